@@ -27,7 +27,7 @@ def test_registry_lists_names_and_rejects_unknown():
 
 
 def test_every_task_has_an_expert():
-    assert set(TASK_NAMES) <= set(experts.EXPERT_FACTORIES)
+    assert set(TASK_NAMES) <= set(experts.EXPERT_MODULES)
 
 
 def test_contact_normal_force_matches_mujoco_c():

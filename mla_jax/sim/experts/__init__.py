@@ -1,0 +1,38 @@
+"""Scripted experts for the rig's tasks, by task name: ``make_expert(env) -> Expert``.
+
+The machinery (``ExpertState``, ``Expert``, waypoint helpers, ``make_expert_rollout``) is in
+``mla_jax.sim.experts.base``; each task's expert is a module here with the task's name that
+defines ``make_expert(env) -> Expert``.
+"""
+from __future__ import annotations
+
+import importlib
+
+from mla_jax.sim.experts.base import (  # noqa: F401  (the package's public API)
+    Expert,
+    ExpertState,
+    ExpertTrajectory,
+    advance,
+    initial_expert_state,
+    make_expert_rollout,
+    move_action,
+    select,
+    tcp,
+    wrap_angle,
+    wrap_half,
+    wrap_quarter,
+)
+
+# task name -> module defining make_expert(env)
+EXPERT_MODULES = {
+    "press_stamp": "mla_jax.sim.experts.press_stamp",
+    "lift_fragile": "mla_jax.sim.experts.lift_fragile",
+}
+
+
+def make_expert(env) -> Expert:
+    """The scripted expert of ``env``'s task (looked up by the task's name)."""
+    name = env.task.name
+    if name not in EXPERT_MODULES:
+        raise KeyError(f"no scripted expert for task {name!r}; experts exist for {sorted(EXPERT_MODULES)}")
+    return importlib.import_module(EXPERT_MODULES[name]).make_expert(env)

@@ -1,0 +1,163 @@
+"""Scripted experts for the rig's tasks: finite-state machines in arrays, on privileged state.
+
+An expert is a pure function ``act(expert_state, sim_state) -> (action, expert_state)`` that
+reads the simulator's ground truth (object poses from ``mjx.Data``, the task's event flags
+from ``SimState.info``, the fingertip tactile readings) and emits the rig's end-effector action
+(per arm: delta xyz, delta Euler rpy, gripper in [0, 1]; see ``mla_jax.sim.control``). Its
+memory is an ``ExpertState`` of fixed-shape arrays (the phase index, steps spent in the phase,
+and a few task-specific scalars), so it runs inside the jitted ``lax.scan`` of a rollout and
+under ``vmap``: every phase's target is computed each step and the current one is selected by
+index, with no Python branching on values.
+
+Each phase is a waypoint (target tcp position and heading, gripper command, speed limit) plus
+an exit rule (position reached, a timer, or a force event); the last phase is ``done`` (hold
+still), which ends a demonstration.
+
+``make_expert_rollout`` runs an expert in a batch of environments (``scan`` over control steps of a
+``vmap`` over environments) and returns the trajectory with observations, actions and the
+expert's phases.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable, Optional
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+
+from mla_jax.sim import control
+from mla_jax.sim.env import RigEnv, RigObservation, SimState
+from mla_jax.sim.scene import ArmInfo
+
+MEMORY_SIZE = 4
+
+
+@flax.struct.dataclass
+class ExpertState:
+    phase: jax.Array  # i32[] current phase
+    timer: jax.Array  # i32[] control steps spent in the phase
+    memory: jax.Array  # f32[MEMORY_SIZE] task-specific scalars (e.g. a force ramp)
+
+
+def initial_expert_state() -> ExpertState:
+    return ExpertState(
+        phase=jnp.zeros((), jnp.int32), timer=jnp.zeros((), jnp.int32), memory=jnp.zeros((MEMORY_SIZE,), jnp.float32)
+    )
+
+
+@dataclasses.dataclass(frozen=True)
+class Expert:
+    """A task's scripted expert bound to one environment.
+
+    act: ``(ExpertState, SimState) -> (f32[A*7] action, ExpertState)``; pure and jittable.
+    num_phases: the ``done`` phase is ``num_phases - 1``.
+    phase_names: for logs and reports.
+    """
+
+    act: Callable[[ExpertState, SimState], tuple]
+    num_phases: int
+    phase_names: tuple
+
+    @property
+    def done_phase(self) -> int:
+        return self.num_phases - 1
+
+
+def wrap_angle(x: jax.Array) -> jax.Array:
+    """Angle(s) wrapped to [-pi, pi)."""
+    return (x + jnp.pi) % (2 * jnp.pi) - jnp.pi
+
+
+def wrap_half(x: jax.Array) -> jax.Array:
+    """Heading of a body with 2-fold symmetry (a rectangular handle) wrapped to [-pi/2, pi/2)."""
+    return (x + jnp.pi / 2) % jnp.pi - jnp.pi / 2
+
+
+def tcp(sim: SimState, arm: ArmInfo) -> tuple:
+    """The arm's end-effector position f32[3] and Euler rpy f32[3]."""
+    pos, mat = control.tcp_pose(sim.data, arm)
+    return pos, control.mat_to_euler_xyz(mat)
+
+
+def move_action(pos, rpy, target_pos, target_rpy, grip, max_step, max_rot=0.15) -> jax.Array:
+    """One arm's action towards a target pose, at most ``max_step`` metres and ``max_rot`` rad.
+
+    pos, rpy, target_pos, target_rpy: f32[3]; grip, max_step: f32[] -> f32[7]
+    """
+    dp = target_pos - pos
+    norm = jnp.linalg.norm(dp)
+    dp = dp * jnp.minimum(1.0, max_step / jnp.maximum(norm, 1e-9))
+    drpy = jnp.clip(wrap_angle(target_rpy - rpy), -max_rot, max_rot)
+    return jnp.concatenate([dp, drpy, jnp.reshape(grip, (1,))]).astype(jnp.float32)
+
+
+def wrap_quarter(x: jax.Array) -> jax.Array:
+    """Heading of a body with 4-fold symmetry (a square box) wrapped to [-pi/4, pi/4)."""
+    q = jnp.pi / 2
+    return (x + q / 2) % q - q / 2
+
+
+def select(phase: jax.Array, table: jax.Array) -> jax.Array:
+    """Row ``phase`` of a per-phase table f32[K, ...] (clamped to the last row)."""
+    return table[jnp.clip(phase, 0, table.shape[0] - 1)]
+
+
+def advance(es: ExpertState, exit_now: jax.Array, memory: Optional[jax.Array] = None) -> ExpertState:
+    """Moves to the next phase when ``exit_now`` (bool[]) and counts the timer."""
+    phase = es.phase + exit_now.astype(jnp.int32)
+    timer = jnp.where(exit_now, 0, es.timer + 1)
+    return ExpertState(phase=phase, timer=timer, memory=es.memory if memory is None else memory)
+
+
+# ------------------------------------------------------------------------------------------
+@flax.struct.dataclass
+class ExpertTrajectory:
+    observation: Optional[RigObservation]  # fields [B, T, ...] (None without observations)
+    action: jax.Array  # f32[B, T, A*7] the (clipped) action applied at each step
+    phase: jax.Array  # i32[B, T] expert phase when the action was chosen
+    success: jax.Array  # bool[B, T] task success after each step
+    progress: jax.Array  # f32[B, T]
+    info: dict  # the task's event arrays after each step, [B, T, ...]
+    tactile: jax.Array  # f32[B, T, A, 12] noise-free tactile after each step
+
+
+def make_expert_rollout(env: RigEnv, expert: Expert, num_steps: int, *, observe: bool = True):
+    """A jitted ``keys f32[B] -> (final SimState, ExpertTrajectory)`` running the expert.
+
+    Observations (if ``observe``) are rendered before each step, so ``observation[t]`` is
+    what the robot saw when ``action[t]`` was applied. One ``scan`` over control steps of a
+    ``vmap`` over environments.
+    """
+
+    def one(carry, _):
+        sim, es = carry
+        obs = env.observe(sim) if observe else None
+        action, es_next = expert.act(es, sim)
+        action = jnp.concatenate(
+            [control.clip_action(action[7 * i : 7 * i + 7]) for i in range(env.num_arms)]
+        )
+        nxt = env.step(sim, action)
+        out = (obs, action, es.phase, env.success(nxt), env.progress(nxt), nxt.info, nxt.tactile)
+        return (nxt, es_next), out
+
+    @jax.jit
+    def run(keys):
+        sims = jax.vmap(env.reset)(keys)
+        ess = jax.vmap(lambda _: initial_expert_state())(keys)
+        step = jax.vmap(one, in_axes=((0, 0), None))
+        (final, _), (obs, action, phase, succ, prog, info, tac) = jax.lax.scan(
+            lambda c, x: step(c, x), (sims, ess), None, length=num_steps
+        )
+        swap = lambda x: jnp.swapaxes(x, 0, 1)
+        return final, ExpertTrajectory(
+            observation=jax.tree_util.tree_map(swap, obs) if observe else None,
+            action=swap(action),
+            phase=swap(phase),
+            success=swap(succ),
+            progress=swap(prog),
+            info=jax.tree_util.tree_map(swap, info),
+            tactile=swap(tac),
+        )
+
+    return run
