@@ -46,7 +46,7 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 
 def load_bundle(checkpoint: pathlib.Path, task_name: str) -> rollout.PolicyBundle:
-    from mla_jax.training.checkpoints import load_checkpoint
+    from mla_jax.training.checkpoints import load_checkpoint, trained_inputs
 
     config, params, stats, tokenizer = load_checkpoint(checkpoint)
     if tokenizer is None:
@@ -66,6 +66,7 @@ def load_bundle(checkpoint: pathlib.Path, task_name: str) -> rollout.PolicyBundl
         action_bounds=None if dataset_stats is None else dataset_stats.action,
         state_bounds=None if dataset_stats is None else dataset_stats.state,
         tokenizer=tokenizer,
+        inputs=trained_inputs(checkpoint),
     )
 
 

@@ -58,6 +58,26 @@ class Observation:
     def batch_size(self) -> int:
         return self.image.shape[0]
 
+    def keep_only(self, inputs) -> "Observation":
+        """This observation with the modalities not named in ``inputs`` marked absent (zeros and
+        mask: the paper's reserved tokens). How a training stage withholds an input, and how the
+        evaluator withholds the same one from a policy trained without it."""
+        changes = {}
+        for name in MODALITY_FLAGS:
+            if name not in inputs:
+                changes[name] = jnp.zeros_like(getattr(self, name))
+                changes[MODALITY_FLAGS[name]] = jnp.zeros_like(getattr(self, MODALITY_FLAGS[name]))
+        return self.replace(**changes) if changes else self
+
+
+# observation field -> its presence flag
+MODALITY_FLAGS = {
+    "image": "image_present",
+    "point_cloud": "point_cloud_present",
+    "tactile": "tactile_present",
+    "state": "state_present",
+}
+
 
 @flax.struct.dataclass
 class FutureTargets:

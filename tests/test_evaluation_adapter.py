@@ -74,3 +74,18 @@ def test_normalization_of_jax_arrays_equals_numpy_inside_jit():
     np.testing.assert_allclose(np.asarray(jax.jit(lambda v: normalize(v, bounds))(jnp.asarray(x))), normalize(x, bounds), atol=1e-6)
     y = rng.uniform(-1, 1, (8, 14)).astype(np.float32)
     np.testing.assert_allclose(np.asarray(jax.jit(lambda v: unnormalize(v, bounds))(jnp.asarray(y))), unnormalize(y, bounds), atol=1e-5)
+
+
+def test_adapter_withholds_what_the_policy_was_not_trained_on():
+    """A policy trained without tactile gets tactile zeroed and masked, as in its training batches."""
+    rng = np.random.default_rng(2)
+    cfg = mla_config("tiny")
+    rig = _rig_batch(rng)
+    tokens = jnp.zeros((2, cfg.max_text_len), jnp.int32)
+    mask = jnp.ones((2, cfg.max_text_len), bool)
+    full = rig_to_model_observation(rig, tokens, mask, cfg, None)
+    blind = rig_to_model_observation(rig, tokens, mask, cfg, None, inputs=("image", "point_cloud", "state"))
+    assert float(jnp.abs(full.tactile).sum()) > 0 and bool(full.tactile_present.all())
+    assert float(jnp.abs(blind.tactile).sum()) == 0.0 and not bool(blind.tactile_present.any())
+    np.testing.assert_array_equal(np.asarray(blind.image), np.asarray(full.image))
+    assert bool(blind.point_cloud_present.all()) and bool(blind.state_present.all())

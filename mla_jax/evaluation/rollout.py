@@ -18,7 +18,7 @@ harness itself can be tested against the experts' known success rates.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Callable, Optional
+from typing import Any, Callable, Optional, Sequence
 
 import flax.struct
 import jax
@@ -70,6 +70,7 @@ def rig_to_model_observation(
     text_mask: jax.Array,
     config: MLAConfig,
     state_bounds: Optional[Bounds],
+    inputs: Optional[Sequence[str]] = None,
 ) -> Observation:
     """Batched rig observation (leading axis B) -> the model's ``Observation``.
 
@@ -77,6 +78,9 @@ def rig_to_model_observation(
     model's size (intrinsics rescaled with it), the 1024-point cloud reduced by FPS to the
     model's ``num_points``, state normalized by the dataset's q01/q99 bounds (gripper kept),
     tactile in newtons as stored. text_tokens: i32[B, L], text_mask: bool[B, L].
+    ``inputs``: the modalities the policy was trained on (its training config's ``inputs``;
+    None: all of ``config.modalities``); the others are zeroed and masked exactly as in
+    training (``Observation.keep_only``), so a policy trained without tactile never sees it.
     """
     b, h, w, _ = rig.image.shape
     size = config.image_size
@@ -91,7 +95,7 @@ def rig_to_model_observation(
         cloud = gather_points(cloud, idx)
     state = rig.state if state_bounds is None else normalize(rig.state, state_bounds)
     present = lambda name: jnp.full((b,), name in config.modalities, bool)
-    return Observation(
+    obs = Observation(
         image=image,
         point_cloud=cloud,
         tactile=rig.tactile,
@@ -106,6 +110,7 @@ def rig_to_model_observation(
         tactile_present=present("tactile"),
         state_present=present("state"),
     )
+    return obs if inputs is None else obs.keep_only(tuple(inputs))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -117,6 +122,7 @@ class PolicyBundle:
     action_bounds: Optional[Bounds]
     state_bounds: Optional[Bounds]
     tokenizer: object  # mla_jax.tokenizers.TextTokenizer
+    inputs: Optional[tuple] = None  # modalities it was trained on (None: all of config.modalities)
 
 
 def mla_policy_controller(bundle: PolicyBundle, instruction: str, batch_size: Optional[int] = None,
@@ -137,7 +143,8 @@ def mla_policy_controller(bundle: PolicyBundle, instruction: str, batch_size: Op
         del states
         b = rig.image.shape[0]
         obs = rig_to_model_observation(rig, jnp.broadcast_to(tokens, (b,) + tokens.shape[1:]),
-                                       jnp.broadcast_to(mask, (b,) + mask.shape[1:]), cfg, bundle.state_bounds)
+                                       jnp.broadcast_to(mask, (b,) + mask.shape[1:]), cfg, bundle.state_bounds,
+                                       bundle.inputs)
         normalized = sample_actions(model, bundle.params, obs, key, num_steps=num_steps)[:, 0]
         if bundle.action_bounds is not None:
             normalized = unnormalize(normalized, bundle.action_bounds)

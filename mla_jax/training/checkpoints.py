@@ -160,3 +160,11 @@ def load_checkpoint(path) -> tuple[MLAConfig, Any, Any, Any]:
     params = {"params": out["params"]["policy"]}
     return (config, params, _stats_from_json(meta.get("dataset_statistics")),
             deserialize_tokenizer(meta.get("tokenizer")))
+
+
+def trained_inputs(path) -> Optional[tuple]:
+    """The modalities the checkpoint's policy was trained on (its config's ``inputs``), or None
+    for a checkpoint whose meta records no training config."""
+    meta = read_checkpoint(path, items=("meta",))[0]["meta"]
+    inputs = (meta.get("train_config") or {}).get("inputs")
+    return None if inputs is None else tuple(inputs)

@@ -27,14 +27,6 @@ from mla_jax.model.diffusion import DiffusionSchedule, make_schedule
 from mla_jax.model.heads import ContrastiveHeads
 from mla_jax.types import TACTILE_DIM_PER_ARM, Batch, Observation
 
-_PRESENT = {
-    "image": "image_present",
-    "point_cloud": "point_cloud_present",
-    "tactile": "tactile_present",
-    "state": "state_present",
-}
-
-
 @dataclasses.dataclass(frozen=True)
 class TrainModules:
     policy: nn.Module
@@ -87,13 +79,7 @@ def build_modules(config: ml_collections.ConfigDict, model: MLAConfig, policy: n
 
 def stage_observation(obs: Observation, inputs) -> Observation:
     """Marks the modalities a stage does not feed as absent (zeros + mask, the reserved tokens)."""
-    changes = {}
-    for name, flag in _PRESENT.items():
-        if name not in inputs:
-            value = getattr(obs, name)
-            changes[name] = jnp.zeros_like(value)
-            changes[flag] = jnp.zeros_like(getattr(obs, flag))
-    return obs.replace(**changes) if changes else obs
+    return obs.keep_only(inputs)
 
 
 def _apply(module, params, *args):
