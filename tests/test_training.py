@@ -97,6 +97,10 @@ def test_merge_params_reports_by_name_and_shape():
 
 def test_config_validation_names_the_key():
     c = default_config("sft")
+    c.data.anchors = "every"
+    with pytest.raises(ValueError, match="config.data.anchors='every'"):
+        validate(c)
+    c.data.anchors = ""
     c.loss.diffusion_repeats = 0
     with pytest.raises(ValueError, match="diffusion_repeats"):
         validate(c)

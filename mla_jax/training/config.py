@@ -92,6 +92,10 @@ def default_config(stage: str) -> ml_collections.ConfigDict:
     c.data.demo_tasks = ""  # comma-separated rig tasks for the default demo set; empty: all
     c.data.demo_episodes = 20  # per task, when the default set has to be made
     c.data.shuffle_buffer = 1000
+    # '' keeps each dataset's registry default (the rig: keyframe actions at keyframe anchors);
+    # 'recorded' + 'all' trains a per-control-step policy on the demonstrations' own actions
+    c.data.action_source = ""  # '' | 'recorded' | 'keyframe'
+    c.data.anchors = ""  # '' | 'keyframes' | 'all'
     c.data.tokenizer = ""  # SentencePiece .model file; empty: byte-level (fits the tiny/small vocab)
 
     c.mesh = ml_collections.ConfigDict()
@@ -130,5 +134,9 @@ def validate(config: ml_collections.ConfigDict) -> None:
         raise ValueError(f"config.optimizer.schedule={config.optimizer.schedule!r}")
     if config.steps < 1 or config.batch_size < 1:
         raise ValueError(f"config.steps ({config.steps}) and config.batch_size ({config.batch_size}) must be >= 1")
+    if config.data.action_source not in ("", "recorded", "keyframe"):
+        raise ValueError(f"config.data.action_source={config.data.action_source!r}; '', 'recorded' or 'keyframe'")
+    if config.data.anchors not in ("", "keyframes", "all"):
+        raise ValueError(f"config.data.anchors={config.data.anchors!r}; '', 'keyframes' or 'all'")
     if config.model.dtype not in ("float32", "bfloat16"):
         raise ValueError(f"config.model.dtype={config.model.dtype!r}; 'float32' or 'bfloat16'")

@@ -82,16 +82,21 @@ def default_demos(config, *, progress: bool = True) -> list[str]:
     """The rig's demonstration datasets under ``config.data.demos_dir``, made first if missing.
 
     Returns the TFDS version dirs ``<demos_dir>/mla_rig_<task>/1.0.0``, one per task
-    (``config.data.demo_tasks``, default all rig tasks).
+    (``config.data.demo_tasks``, default every rig task with ``config.model.num_arms`` arms).
     """
     from mla_jax.sim import make_demos, rlds_writer
-    from mla_jax.sim.tasks import TASK_NAMES
+    from mla_jax.sim.tasks import TASK_NAMES, get_task
 
     root = pathlib.Path(config.data.demos_dir).expanduser()
-    tasks = [t for t in config.data.demo_tasks.split(",") if t] or list(TASK_NAMES)
+    arms = int(config.model.num_arms)
+    tasks = [t for t in config.data.demo_tasks.split(",") if t] or [
+        t for t in TASK_NAMES if get_task(t).num_arms == arms]
     unknown = [t for t in tasks if t not in TASK_NAMES]
     if unknown:
         raise ValueError(f"config.data.demo_tasks: unknown rig tasks {unknown}; choose from {TASK_NAMES}")
+    wrong = [t for t in tasks if get_task(t).num_arms != arms]
+    if wrong:
+        raise ValueError(f"config.data.demo_tasks: {wrong} do not have config.model.num_arms={arms} arms")
     dirs = []
     for task in tasks:
         path = root / rlds_writer.dataset_name(task) / rlds_writer.DATASET_VERSION
@@ -125,7 +130,9 @@ def data_config(config, model: MLAConfig, dirs):
         path = pathlib.Path(d).expanduser()
         if not path.exists():
             raise FileNotFoundError(f"config.data.dataset_dirs: {path} does not exist")
-        datasets.append(DatasetConfig(name=path.parent.name, path=str(path)))
+        datasets.append(DatasetConfig(name=path.parent.name, path=str(path),
+                                      action_source=config.data.action_source or None,
+                                      anchors=config.data.anchors or None))
     return DataConfig(datasets=tuple(datasets), max_text_len=model.max_text_len,
                       shuffle_buffer=int(config.data.shuffle_buffer))
 
