@@ -3,6 +3,7 @@
     python evaluate.py --checkpoint WORKDIR --tasks press_stamp,lift_fragile --episodes 20 --batch 8
     python evaluate.py --expert --tasks press_stamp --episodes 8          # the scripted experts
     python evaluate.py --checkpoint WORKDIR --tasks press_stamp --baseline  # + the Python-loop baseline
+    python evaluate.py --checkpoint POST_WORKDIR --predictions 4 [--data DIR]  # next-keyframe figures
 
 Each batch of B environments is one compiled program (render -> point cloud -> tokenize ->
 KV-cached DDIM -> unnormalize -> IK -> physics, scanned over the episode). The report
@@ -22,6 +23,7 @@ import numpy as np
 from tqdm import tqdm
 
 from mla_jax.evaluation import report as report_lib
+from mla_jax.compile_cache import enable_compile_cache
 from mla_jax.evaluation import rollout, video
 
 
@@ -30,7 +32,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--checkpoint", type=pathlib.Path, help="training workdir or one checkpoint step folder")
     src.add_argument("--expert", action="store_true", help="evaluate the tasks' scripted experts instead")
-    p.add_argument("--tasks", required=True, help="comma-separated task names")
+    p.add_argument("--tasks", default="", help="comma-separated task names (required unless --predictions)")
     p.add_argument("--episodes", type=int, default=10, help="episodes per task")
     p.add_argument("--batch", type=int, default=8, help="environments simulated at once")
     p.add_argument("--seed", type=int, default=0)
@@ -39,7 +41,16 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--videos", type=int, default=2, help="episodes per task saved as GIF with tactile traces")
     p.add_argument("--baseline", action="store_true", help="also time the Python-loop baseline on one batch")
     p.add_argument("--out", type=pathlib.Path, default=None, help="report folder (default: CHECKPOINT/eval)")
+    p.add_argument("--predictions", type=int, default=0, metavar="N",
+                   help="post-trained checkpoints: N samples per dataset of predicted vs true next keyframe, "
+                        "as OUT/predictions/<task>_<i>.png and predictions.json")
+    p.add_argument("--data", default=None, help="comma-separated RLDS dataset dirs for --predictions "
+                                               "(default: the datasets the checkpoint trained on)")
     args = p.parse_args(argv)
+    if not args.tasks and not args.predictions:
+        p.error("--tasks is required (unless --predictions N)")
+    if args.predictions and not args.checkpoint:
+        p.error("--predictions needs --checkpoint")
     if args.episodes < 1 or args.batch < 1:
         p.error("--episodes and --batch must be >= 1")
     return args
@@ -131,8 +142,18 @@ def evaluate_task(args, name: str, out_dir: pathlib.Path) -> tuple[report_lib.Ta
 
 def main(argv=None) -> int:
     args = parse_args(argv)
+    enable_compile_cache()
     names = [t.strip() for t in args.tasks.split(",") if t.strip()]
     out_dir = args.out or ((args.checkpoint / "eval") if args.checkpoint else pathlib.Path("eval_expert"))
+    if args.predictions:
+        from mla_jax.evaluation import predictions
+
+        data = [d for d in (args.data or "").split(",") if d] or None
+        written = predictions.write_predictions(args.checkpoint, out_dir / "predictions", data_dirs=data,
+                                                num_samples=args.predictions, seed=args.seed)
+        print(f"predictions: {len(written['samples'])} figures in {out_dir / 'predictions'}")
+        if not names:
+            return 0
     results, speeds = [], {}
     for name in names:
         result, speed = evaluate_task(args, name, out_dir)
