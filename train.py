@@ -16,6 +16,7 @@ from absl import app, flags
 from absl import logging as absl_logging
 from ml_collections import config_flags
 
+from mla_jax.compile_cache import enable_compile_cache
 from mla_jax.training.loop import train
 
 _CONFIG = config_flags.DEFINE_config_file("config", "configs/sft.py", "training config file")
@@ -30,6 +31,7 @@ def main(argv):
     absl_logging.set_verbosity(absl_logging.WARNING)
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s", force=True)
     logging.getLogger("mla_jax").setLevel(logging.INFO)
+    enable_compile_cache()
     result = train(_CONFIG.value)
     log.info("finished at step %d: %s", result["step"], {k: round(v, 5) for k, v in result["metrics"].items()})
 

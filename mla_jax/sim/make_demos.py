@@ -160,6 +160,9 @@ def main(argv=None) -> int:
     parser.add_argument("--overwrite", action="store_true")
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
+    from mla_jax.compile_cache import enable_compile_cache
+
+    enable_compile_cache()
     summary = generate_demos(
         args.task, args.episodes, args.out, batch_size=args.batch, seed=args.seed, max_attempts=args.max_attempts,
         overwrite=args.overwrite, progress=not args.no_progress, num_points=args.num_points,
