@@ -15,7 +15,8 @@ import pytest
 
 import evaluate
 from mla_jax.evaluation import predictions as P
-from test_training import run, tiny_config
+from mla_jax.training.config import model_config
+from test_training import tiny_config
 
 NUM_SAMPLES = 2
 
@@ -122,7 +123,17 @@ def test_evaluate_cli_writes_predictions(post_run, tmp_path):
 
 
 def test_non_post_checkpoint_is_refused_by_name_and_stage(tmp_path):
-    run(tiny_config("sft", tmp_path / "sft", steps=1, save_every=1))  # stand-in policy: seconds
+    # An SFT checkpoint in the training's on-disk layout, written directly (no step to compile).
+    from types import SimpleNamespace
+
+    from mla_jax.training.checkpoints import Checkpointer, make_meta
+
+    c = tiny_config("sft", tmp_path / "sft")
+    ckpt = Checkpointer(c.workdir, async_save=False)
+    state = SimpleNamespace(params={"policy": {"w": np.zeros(2, np.float32)}, "heads": {"w": np.zeros(2, np.float32)}},
+                            step=np.int32(1), opt_state={"mu": np.zeros(2, np.float32)}, rng=np.zeros(2, np.uint32))
+    ckpt.save(1, state, make_meta(c, model_config(c), None, None, 1))
+    ckpt.close()
     with pytest.raises(P.NotPostTrainedError, match=r"sft.*stage 'sft'.*post-trained"):
         P.write_predictions(tmp_path / "sft", tmp_path / "out", data_dirs=["unused"])
     assert not (tmp_path / "out").exists()

@@ -47,7 +47,7 @@ _TRUE = np.array([40, 90, 220], np.uint8)  # true points / bars
 _CMAP = np.array([[68, 1, 84], [59, 82, 139], [33, 145, 140], [94, 201, 98], [253, 231, 37]], np.float32)
 PAD = 4  # pixels between panels
 TITLE_H = 14  # pixels of a panel's title bar
-FOOTER_H = 30  # pixels of the metrics footer (two text lines)
+FOOTER_H = 42  # pixels of the metrics footer (three text lines)
 COLUMNS = 4
 
 
@@ -315,6 +315,7 @@ def sample_metrics(pred: dict, batch, i: int) -> dict:
         "baseline_current_frame": {
             "image_mse": copy_mse,
             "image_psnr_db": psnr(copy_mse),
+            "image_mse_foreground": image_mse(obs.image[i], true_img, fg),
             "point_cloud_chamfer_l2": chamfer(obs.point_cloud[i], fut.point_cloud[i]),
             "tactile_mse": float(np.mean(np.square(obs.tactile[i].astype(np.float64) - fut.tactile[i]))),
         },
@@ -481,16 +482,19 @@ def render_figure(current_image, pred_image, true_image, pred_points, true_point
             fig[top + TITLE_H:top + TITLE_H + s, left:left + s] = panel
             _text(fig, (left + 1, top + 1), name)
     footer = height - FOOTER_H
+    if title:
+        _text(fig, (PAD, footer + 1), f"{title}   [in brackets: the current frame as the prediction]"
+              if metrics else title)
     if metrics:
         base = metrics.get("baseline_current_frame", {})
-        _text(fig, (PAD, footer + 1),
-              f"{title}  image MSE {metrics['image_mse']:.4f} PSNR {metrics['image_psnr_db']:.1f} dB"
-              f"  (current frame: {base.get('image_mse', float('nan')):.4f})")
-        _text(fig, (PAD, footer + 15),
-              f"Chamfer-L2 {metrics['point_cloud_chamfer_l2']:.5f} (current: "
-              f"{base.get('point_cloud_chamfer_l2', float('nan')):.5f})  tactile MSE {metrics['tactile_mse']:.4f}")
-    elif title:
-        _text(fig, (PAD, footer + 1), title)
+        b = lambda key, fmt: format(base[key], fmt) if key in base else "-"  # noqa: E731
+        _text(fig, (PAD, footer + 14),
+              f"image MSE {metrics['image_mse']:.4f} [{b('image_mse', '.4f')}]  "
+              f"PSNR {metrics['image_psnr_db']:.1f} dB [{b('image_psnr_db', '.1f')}]  "
+              f"foreground MSE {metrics['image_mse_foreground']:.4f} [{b('image_mse_foreground', '.4f')}]")
+        _text(fig, (PAD, footer + 27),
+              f"Chamfer-L2 {metrics['point_cloud_chamfer_l2']:.5f} [{b('point_cloud_chamfer_l2', '.5f')}]  "
+              f"tactile MSE {metrics['tactile_mse']:.4f} [{b('tactile_mse', '.4f')}]")
     return fig
 
 
