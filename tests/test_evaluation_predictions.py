@@ -7,6 +7,7 @@ are checked on it.
 """
 import json
 import math
+import re
 
 import imageio.v3 as iio
 import jax
@@ -134,6 +135,7 @@ def test_non_post_checkpoint_is_refused_by_name_and_stage(tmp_path):
                             step=np.int32(1), opt_state={"mu": np.zeros(2, np.float32)}, rng=np.zeros(2, np.uint32))
     ckpt.save(1, state, make_meta(c, model_config(c), None, None, 1))
     ckpt.close()
-    with pytest.raises(P.NotPostTrainedError, match=r"sft.*stage 'sft'.*post-trained"):
+    with pytest.raises(P.NotPostTrainedError,
+                       match=re.escape(f"checkpoint {tmp_path / 'sft'} (step 1) is from training stage 'sft'")):
         P.write_predictions(tmp_path / "sft", tmp_path / "out", data_dirs=["unused"])
     assert not (tmp_path / "out").exists()
