@@ -1,0 +1,265 @@
+"""Wipe a board clean: pick an eraser and wipe marked cells; a cell clears only when the eraser
+slides over it pressed with a contact force inside a band.
+
+Scene (an MJCF fragment, since the felt and the board need joints other than a free joint):
+
+* ``eraser`` (free): a 4.4 x 2.4 x 4.4 cm box handle, pinched across its 4.4 cm (x), under a
+  6 cm knob (as the stamp of ``press_stamp``), over a sprung felt block (6 x 3.6 x 2 cm,
+  body ``eraser_felt``) on a slide joint along the handle's z: a preloaded spring
+  (``FELT_STIFFNESS``) that compresses by up to ``FELT_TRAVEL`` before the block bottoms out
+  on a stiff stop. The spring is the eraser's compliance: the felt/board normal force is
+  ``FELT_PRELOAD + FELT_STIFFNESS * compression`` (plus the block's weight) over the travel,
+  and past it the stop is rigid and the force jumps. The band [``FORCE_LOW``,
+  ``FORCE_HIGH``] = [3, 8] N is compression 2.7 to 11 mm (a fixed height would do only if
+  the board's height and the felt's place in the hand were known to a few millimetres: the
+  tactile pads' shear, which carries the press force, is the direct signal). The eraser's
+  body origin is the centre of the felt's wiping face at rest.
+* ``board``: a white 18 x 7 cm box whose top face lies ``BOARD_TOP_Z`` (0.4 to 2.4 cm, random)
+  above the table (its lower part sinks into the table, with which it does not collide),
+  carrying ``NUM_CELLS`` dark 4 x 4 cm marked cells (visual-only geoms) in a row along its
+  x axis (pitch ``CELL_PITCH``). So that ``init`` can place it, it sits on x, y, z slide
+  joints and a yaw hinge, gravity-compensated and with ``BOARD_DAMPING`` on every joint: it
+  is practically immovable (it creeps under 0.1 mm/s under a 10 N push). Its body origin is
+  the centre of its top face.
+
+Initial condition (from the key): the board and the eraser on opposite sides of the
+workspace centre line (which side is random), at random positions and headings, and the
+board's height.
+
+Contact bits: the felt collides with the table and the board, the board with the felt only,
+the handle with the table and the pads/hand, the knob with the pads/hand only (a subset of
+what ``OBJECT_CONTACT_ATTRS`` would give: MJX evaluates 9 candidate pairs, where the default
+bits on all four geoms would give 19).
+
+Clearing rule (``update_info``, once per control step): a marked cell accumulates one wipe
+step when, at the end of that control step, (a) the felt/board normal force is inside
+[``FORCE_LOW``, ``FORCE_HIGH``], (b) the felt's centre lies over the cell (board frame), and
+(c) the felt moved at least ``MIN_SLIDE`` in the table plane since the previous control step
+(wiping, not pressing in place). A cell with ``CLEAR_STEPS`` wipe steps is cleared (latched).
+Pressing too lightly (below the band) or too hard (above it: the felt is near or past its
+stop) does not count; pressing harder than ``SCRATCH_FORCE`` scratches the board (latched
+``scratched``), which fails the episode.
+
+Events (``info``): ``press_force`` the felt/board normal force (N); ``max_press_force``;
+``wipe_steps`` f32[NUM_CELLS]; ``cleared`` bool[NUM_CELLS]; ``last_xy`` the felt centre at
+the previous step; ``lifted`` latches once the eraser is ``LIFT_HEIGHT`` above the table;
+``scratched``. Success = every cell cleared and not scratched. Progress = 0.1 * lifted +
+0.9 * mean over cells of min(wipe_steps / CLEAR_STEPS, 1), and 0 once scratched.
+
+The cells do not change colour when cleared (``update_info`` cannot write the simulator
+state), so a camera sees all cells marked throughout; the cleared state is in ``info`` only.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mla_jax.sim.task_api import TaskInit
+from mla_jax.sim.tasks import _common
+
+NUM_CELLS = 3
+CELL_HALF = 0.02  # metres: 4 x 4 cm cells
+CELL_PITCH = 0.05  # centre-to-centre along the board's x axis
+CELL_CENTRES = tuple((k - (NUM_CELLS - 1) / 2) * CELL_PITCH for k in range(NUM_CELLS))  # board-frame x
+BOARD_HALF = (0.09, 0.035, 0.0125)
+BOARD_TOP_Z = (0.004, 0.024)  # height of the board's top face above the table (its lower part is sunk in the table)
+BOARD_DAMPING = 1e5  # N s/m on the board's joints (with gravity compensated): it creeps < 0.1 mm/s under a 10 N push
+
+FORCE_LOW = 3.0  # newtons between the felt and the board: the clearing band
+FORCE_HIGH = 8.0
+SCRATCH_FORCE = 25.0  # above this the board is scratched (failure)
+CLEAR_STEPS = 3  # control steps of in-band sliding over a cell
+MIN_SLIDE = 0.002  # metres the felt must slide per control step to count as wiping
+LIFT_HEIGHT = 0.03
+
+FELT_HALF = (0.03, 0.018, 0.01)
+FELT_MASS = 0.04
+FELT_STIFFNESS = 600.0  # N/m
+FELT_PRELOAD = 1.0  # N at rest (the spring holds the felt against its lower stop)
+FELT_TRAVEL = 0.014  # metres of compression before the felt bottoms out (less than its thickness)
+FELT_DAMPING = 6.0  # N s/m
+HANDLE_HALF = (0.022, 0.012, 0.022)  # pinched across its x extent
+KNOB_HALF = (0.03, 0.012, 0.006)
+HANDLE_Z = 2 * FELT_HALF[2] + HANDLE_HALF[2]  # handle centre above the eraser origin
+KNOB_Z = HANDLE_Z + HANDLE_HALF[2] + KNOB_HALF[2]
+GRASP_HEIGHT = HANDLE_Z + HANDLE_HALF[2] - 0.013  # tcp height above the origin (pad tops 3 mm under the knob)
+
+BOARD_X = (0.44, 0.54)
+BOARD_SIDE_Y = (0.09, 0.15)  # |y| of the board centre
+BOARD_MAX_YAW = 0.5
+ERASER_X = (0.42, 0.55)
+ERASER_SIDE_Y = (0.07, 0.15)
+ERASER_MAX_YAW = 0.4
+
+# The felt has priority, so its friction is used on the board and the table (instead of the max with their 1).
+_FELT_FRICTION = "0.6 0.005 0.0001"
+
+
+def _box(name, half, pos, rgba, extra):
+    f = lambda v: " ".join(f"{float(x):.6g}" for x in v)
+    return f'<geom name="{name}" type="box" size="{f(half)}" pos="{f(pos)}" rgba="{f(rgba)}" {extra}/>'
+
+
+def _fragment() -> str:
+    visual = 'contype="0" conaffinity="0" mass="0"'
+    handle = _box(
+        "eraser_handle", HANDLE_HALF, (0, 0, HANDLE_Z), (0.2, 0.35, 0.75, 1),
+        'contype="2" conaffinity="5" condim="3" friction="2 0.005 0.0001" mass="0.03"',  # a rubbery grip
+    )
+    knob = _box(
+        "eraser_knob", KNOB_HALF, (0, 0, KNOB_Z), (0.2, 0.35, 0.75, 1),
+        'contype="2" conaffinity="4" condim="3" mass="0.01"',
+    )
+    felt = _box(
+        "eraser_felt", FELT_HALF, (0, 0, FELT_HALF[2]), (0.25, 0.25, 0.25, 1),
+        f'contype="2" conaffinity="9" condim="3" priority="1" friction="{_FELT_FRICTION}" mass="{FELT_MASS}"',
+    )
+    springref = -FELT_PRELOAD / FELT_STIFFNESS
+    # The board's body origin is the centre of its top face; it collides with the felt only.
+    board = _box("board_surface", BOARD_HALF, (0, 0, -BOARD_HALF[2]), (0.95, 0.95, 0.95, 1), 'contype="8" conaffinity="0" condim="3"')
+    cells = "".join(
+        _box(f"board_cell{k}", (CELL_HALF, CELL_HALF, 0.0003), (c, 0, 0.0003), (0.15, 0.15, 0.15, 1), visual)
+        for k, c in enumerate(CELL_CENTRES)
+    )
+    return f"""
+    <body name="eraser" pos="0.5 -0.1 0"><freejoint name="eraser_free"/>
+      {handle}{knob}
+      <body name="eraser_felt" pos="0 0 0">
+        <joint name="eraser_spring" type="slide" axis="0 0 1" range="0 {FELT_TRAVEL}" stiffness="{FELT_STIFFNESS}"
+               springref="{springref:.6g}" damping="{FELT_DAMPING}" armature="0.001"
+               solreflimit="0.01 1" solimplimit="0.95 0.99 0.001"/>
+        {felt}
+      </body>
+    </body>
+    <body name="board" pos="0 0 0" gravcomp="1">
+      <inertial pos="0 0 0" mass="1" diaginertia="1e-2 1e-2 1e-2"/>
+      <joint name="board_x" type="slide" axis="1 0 0" damping="{BOARD_DAMPING:g}" armature="1"/>
+      <joint name="board_y" type="slide" axis="0 1 0" damping="{BOARD_DAMPING:g}" armature="1"/>
+      <joint name="board_z" type="slide" axis="0 0 1" damping="{BOARD_DAMPING:g}" armature="1"/>
+      <joint name="board_yaw" type="hinge" axis="0 0 1" damping="{BOARD_DAMPING:g}" armature="0.1"/>
+      {board}{cells}
+    </body>"""
+
+
+class WipeBoard:
+    name = "wipe_board"
+    num_arms = 1
+    instruction = "wipe the marked cells off the board with the eraser"
+    episode_length = 120
+
+    def __init__(self):
+        self.objects = _fragment()
+        self._bound = None
+
+    def bind(self, model, scene):
+        """Resolves the ids this task reads (static ints); called by ``init``."""
+        b = scene.object_body_ids
+        jadr = lambda n: int(model.jnt_qposadr[model.joint(n).id])
+        self._bound = dict(
+            eraser=b["eraser"],
+            board=b["board"],
+            felt_body=int(model.body("eraser_felt").id),
+            eraser_adr=_common.free_joint_qpos_adr(model, b["eraser"]),
+            spring_adr=jadr("eraser_spring"),
+            board_adr=(jadr("board_x"), jadr("board_y"), jadr("board_z"), jadr("board_yaw")),
+            felt=int(model.geom("eraser_felt").id),
+            board_surface=int(model.geom("board_surface").id),
+        )
+        return self._bound
+
+    @property
+    def ids(self):
+        if self._bound is None:
+            raise RuntimeError("WipeBoard is not bound to a model yet (make_env(task) binds it on reset)")
+        return self._bound
+
+    def init(self, key, model, scene) -> TaskInit:
+        ids = self.bind(model, scene)
+        k_side, k_b, k_e, k_yb, k_ye, k_zb = jax.random.split(key, 6)
+        side = jnp.where(jax.random.bernoulli(k_side), 1.0, -1.0)
+        b = _common.uniform(k_b, (BOARD_X[0], BOARD_SIDE_Y[0]), (BOARD_X[1], BOARD_SIDE_Y[1]))
+        e = _common.uniform(k_e, (ERASER_X[0], ERASER_SIDE_Y[0]), (ERASER_X[1], ERASER_SIDE_Y[1]))
+        board_yaw = jax.random.uniform(k_yb, (), minval=-BOARD_MAX_YAW, maxval=BOARD_MAX_YAW)
+        eraser_pos = jnp.array([e[0], -side * e[1], 0.0])
+        qpos = jnp.asarray(scene.home_qpos, jnp.float32)
+        qpos = _common.place_free_body(
+            qpos, ids["eraser_adr"], eraser_pos, jax.random.uniform(k_ye, (), minval=-ERASER_MAX_YAW, maxval=ERASER_MAX_YAW)
+        )
+        bx, by, bz, byaw = ids["board_adr"]
+        top = jax.random.uniform(k_zb, (), minval=BOARD_TOP_Z[0], maxval=BOARD_TOP_Z[1])
+        qpos = qpos.at[bx].set(b[0]).at[by].set(side * b[1]).at[bz].set(top).at[byaw].set(board_yaw)
+        qpos = qpos.at[ids["spring_adr"]].set(0.0)
+        info = {
+            "press_force": jnp.zeros((), jnp.float32),
+            "max_press_force": jnp.zeros((), jnp.float32),
+            "wipe_steps": jnp.zeros((NUM_CELLS,), jnp.float32),
+            "cleared": jnp.zeros((NUM_CELLS,), bool),
+            "last_xy": eraser_pos[:2].astype(jnp.float32),
+            "lifted": jnp.zeros((), bool),
+            "scratched": jnp.zeros((), bool),
+        }
+        return TaskInit(qpos=qpos, qvel=jnp.zeros((model.nv,), jnp.float32), info=info)
+
+    # ---------------------------------------------------------------------------------
+    def board_frame(self, data):
+        """Board top-face centre xy f32[2] and heading f32[] (the row of cells runs along the heading)."""
+        ids = self.ids
+        return data.xpos[ids["board"], :2], _common.body_yaw(data, ids["board"])
+
+    def board_top(self, data):
+        """Height of the board's top face. -> f32[]"""
+        return data.xpos[self.ids["board"], 2]
+
+    def cell_centres_world(self, data):
+        """World xy of every cell centre. -> f32[NUM_CELLS, 2]"""
+        centre, yaw = self.board_frame(data)
+        axis = jnp.stack([jnp.cos(yaw), jnp.sin(yaw)])
+        return centre[None] + jnp.asarray(CELL_CENTRES, jnp.float32)[:, None] * axis[None]
+
+    def felt_xy(self, data):
+        """World xy of the felt's centre. -> f32[2]"""
+        return data.xpos[self.ids["felt_body"], :2]
+
+    def clear_rule(self, info, force, felt_xy, centre, yaw):
+        """The clearing rule on explicit quantities (see the module docstring); -> new info.
+
+        force: f32[] felt/board normal force; felt_xy: f32[2]; centre, yaw: the board's pose.
+        """
+        rel = felt_xy - centre
+        c, s = jnp.cos(yaw), jnp.sin(yaw)
+        u = c * rel[0] + s * rel[1]  # board frame
+        v = -s * rel[0] + c * rel[1]
+        over = (jnp.abs(u - jnp.asarray(CELL_CENTRES, jnp.float32)) <= CELL_HALF) & (jnp.abs(v) <= CELL_HALF)
+        in_band = (force >= FORCE_LOW) & (force <= FORCE_HIGH)
+        slid = jnp.linalg.norm(felt_xy - info["last_xy"]) >= MIN_SLIDE
+        wiped = over & in_band & slid
+        steps = info["wipe_steps"] + wiped.astype(jnp.float32)
+        return dict(
+            info,
+            press_force=force,
+            max_press_force=jnp.maximum(info["max_press_force"], force),
+            wipe_steps=steps,
+            cleared=info["cleared"] | (steps >= CLEAR_STEPS),
+            last_xy=felt_xy.astype(jnp.float32),
+            scratched=info["scratched"] | (force > SCRATCH_FORCE),
+        )
+
+    def update_info(self, info, data, tactile):
+        del tactile
+        ids = self.ids
+        force = _common.contact_normal_force(data, [ids["felt"]], [ids["board_surface"]])
+        centre, yaw = self.board_frame(data)
+        new = self.clear_rule(info, force, self.felt_xy(data), centre, yaw)
+        new["lifted"] = info["lifted"] | (data.xpos[ids["eraser"], 2] > LIFT_HEIGHT)
+        return new
+
+    def success(self, info, data):
+        del data
+        return jnp.all(info["cleared"]) & ~info["scratched"]
+
+    def progress(self, info, data):
+        del data
+        wiped = jnp.mean(jnp.clip(info["wipe_steps"] / CLEAR_STEPS, 0.0, 1.0))
+        p = 0.1 * info["lifted"].astype(jnp.float32) + 0.9 * wiped
+        return jnp.where(info["scratched"], 0.0, p)

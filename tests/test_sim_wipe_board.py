@@ -1,0 +1,212 @@
+"""wipe_board: initial conditions, the force-band clearing rule (synthetic and on MuJoCo physics),
+progress/success, and the scripted expert's 100-episode success rate (slow)."""
+import mla_jax  # noqa: F401
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+from mujoco import mjx
+
+from mla_jax.sim import env as env_lib
+from mla_jax.sim.experts.base import make_expert_rollout
+from mla_jax.sim.experts.wipe_board import make_expert
+from mla_jax.sim.scene import build_scene
+from mla_jax.sim.tasks import wipe_board
+from mla_jax.sim.tasks.wipe_board import WipeBoard
+
+
+@pytest.fixture(scope="module")
+def rig():
+    """The task bound to its compiled MuJoCo model (no MJX compile)."""
+    task = WipeBoard()
+    xml, scene = build_scene(task.num_arms, task.objects)
+    model = mujoco.MjModel.from_xml_string(xml)
+    task.bind(model, scene)
+    return task, model, scene
+
+
+def _info(task, model, scene, key=0):
+    return task.init(jax.random.PRNGKey(key), model, scene).info
+
+
+def test_initial_conditions_random_deterministic_and_in_bounds(rig):
+    task, model, scene = rig
+    ids = task.ids
+    ea = ids["eraser_adr"]
+    bx, by, bz, byaw = ids["board_adr"]
+    inits = [task.init(jax.random.PRNGKey(k), model, scene) for k in range(16)]
+    q = np.stack([np.asarray(i.qpos) for i in inits])
+    eraser, board = q[:, ea : ea + 3], q[:, [bx, by]]
+    # Opposite sides of the centre line; both sides occur; inside the sampling boxes.
+    assert np.all(np.sign(eraser[:, 1]) == -np.sign(board[:, 1]))
+    assert set(np.sign(board[:, 1])) == {-1.0, 1.0}
+    assert np.all((board[:, 0] >= wipe_board.BOARD_X[0]) & (board[:, 0] <= wipe_board.BOARD_X[1]))
+    assert np.all((np.abs(board[:, 1]) >= wipe_board.BOARD_SIDE_Y[0]) & (np.abs(board[:, 1]) <= wipe_board.BOARD_SIDE_Y[1]))
+    assert np.all((eraser[:, 0] >= wipe_board.ERASER_X[0]) & (eraser[:, 0] <= wipe_board.ERASER_X[1]))
+    assert np.all((np.abs(eraser[:, 1]) >= wipe_board.ERASER_SIDE_Y[0]) & (np.abs(eraser[:, 1]) <= wipe_board.ERASER_SIDE_Y[1]))
+    assert np.all(eraser[:, 2] == 0.0)
+    top = q[:, bz]
+    assert np.all((top >= wipe_board.BOARD_TOP_Z[0]) & (top <= wipe_board.BOARD_TOP_Z[1]))
+    assert np.all(np.abs(q[:, byaw]) <= wipe_board.BOARD_MAX_YAW)
+    quats = q[:, ea + 3 : ea + 7]
+    np.testing.assert_allclose(np.linalg.norm(quats, axis=1), 1.0, atol=1e-6)
+    assert np.all(np.abs(2 * np.arctan2(quats[:, 3], quats[:, 0])) <= wipe_board.ERASER_MAX_YAW + 1e-6)
+    for col in (eraser[:, 0], board[:, 0], top, q[:, byaw]):
+        assert np.std(col) > 0.2 * (col.max() - col.min()) > 0
+    # Deterministic per key; the arm at home; nothing wiped yet.
+    again = task.init(jax.random.PRNGKey(5), model, scene)
+    np.testing.assert_array_equal(np.asarray(again.qpos), q[5])
+    arm = list(scene.arms[0].joint_qpos_adr)
+    np.testing.assert_allclose(q[0, arm], np.asarray(scene.home_qpos)[arm])
+    info = inits[0].info
+    assert set(info) == {"press_force", "max_press_force", "wipe_steps", "cleared", "last_xy", "lifted", "scratched"}
+    assert info["wipe_steps"].shape == (wipe_board.NUM_CELLS,) and not np.any(np.asarray(info["cleared"]))
+    np.testing.assert_allclose(np.asarray(info["last_xy"]), eraser[0, :2])
+
+
+def test_cells_lie_on_the_board_along_its_heading(rig):
+    task, model, scene = rig
+    data = mujoco.MjData(model)
+    data.qpos[:] = np.asarray(task.init(jax.random.PRNGKey(2), model, scene).qpos)
+    mujoco.mj_forward(model, data)
+    cells = np.asarray(task.cell_centres_world(mjx.put_data(model, data)))
+    for k in range(wipe_board.NUM_CELLS):
+        np.testing.assert_allclose(cells[k], data.geom_xpos[model.geom(f"board_cell{k}").id][:2], atol=1e-5)
+    step = cells[1] - cells[0]
+    assert np.linalg.norm(step) == pytest.approx(wipe_board.CELL_PITCH, abs=1e-5)
+    bx, by, bz, byaw = task.ids["board_adr"]
+    assert np.arctan2(step[1], step[0]) == pytest.approx(data.qpos[byaw], abs=1e-4)
+    # Cell markers sit on the board's top face.
+    top = data.geom_xpos[model.geom("board_cell0").id][2] - model.geom("board_cell0").size[2]
+    assert top == pytest.approx(data.qpos[bz], abs=1e-6)
+
+
+def _wipe(task, info, force, cell, steps, stride=0.004):
+    """``steps`` control steps of sliding back and forth over ``cell`` at ``force``."""
+    centre, yaw = jnp.array([0.5, 0.1]), jnp.asarray(0.3)
+    axis = jnp.array([jnp.cos(yaw), jnp.sin(yaw)])
+    base = centre + wipe_board.CELL_CENTRES[cell] * axis
+    info = dict(info, last_xy=base + stride * 0.5 * axis)  # where the felt was the step before
+    for t in range(steps):
+        xy = base + (stride if t % 2 else -stride) * 0.5 * axis
+        info = task.clear_rule(info, jnp.asarray(force, jnp.float32), xy, centre, yaw)
+    return info
+
+
+def test_clear_rule_needs_force_in_band_sliding_and_position(rig):
+    task, model, scene = rig
+    info0 = _info(task, model, scene)
+    n = wipe_board.CLEAR_STEPS
+    mid = 0.5 * (wipe_board.FORCE_LOW + wipe_board.FORCE_HIGH)
+    # Too light and too hard: no progress even after many steps.
+    for force in (0.5 * wipe_board.FORCE_LOW, wipe_board.FORCE_LOW - 0.1, wipe_board.FORCE_HIGH + 0.1, 1.5 * wipe_board.FORCE_HIGH):
+        info = _wipe(task, info0, force, 1, 4 * n)
+        assert np.all(np.asarray(info["wipe_steps"]) == 0) and not np.any(np.asarray(info["cleared"])), force
+    # In band: one wipe step per control step on that cell only, cleared after CLEAR_STEPS.
+    info = _wipe(task, info0, mid, 1, n - 1)
+    np.testing.assert_array_equal(np.asarray(info["wipe_steps"]), [0, n - 1, 0])
+    assert not np.any(np.asarray(info["cleared"]))
+    info = _wipe(task, info, mid, 1, 1)
+    np.testing.assert_array_equal(np.asarray(info["cleared"]), [False, True, False])
+    assert float(info["press_force"]) == pytest.approx(mid)
+    # Pressing without sliding does not wipe.
+    still = _wipe(task, info0, mid, 0, 2 * n, stride=0.0)
+    assert np.all(np.asarray(still["wipe_steps"]) == 0)
+    still = _wipe(task, info0, mid, 0, 2 * n, stride=0.5 * wipe_board.MIN_SLIDE)
+    assert np.all(np.asarray(still["wipe_steps"]) == 0)
+    # Off the row (beside the cells): nothing.
+    centre, yaw = jnp.array([0.5, 0.1]), jnp.asarray(0.0)
+    off = info0
+    for t in range(2 * n):
+        xy = centre + jnp.array([0.004 * (t % 2), wipe_board.CELL_HALF + 0.005])
+        off = task.clear_rule(off, jnp.asarray(mid), xy, centre, yaw)
+    assert np.all(np.asarray(off["wipe_steps"]) == 0)
+    # Cleared cells stay cleared; scratching latches and fails the episode.
+    assert not bool(info["scratched"]) and float(task.progress(info, None)) > 0
+    scratched = task.clear_rule(info, jnp.asarray(wipe_board.SCRATCH_FORCE + 1.0), jnp.array([0.0, 0.0]), centre, yaw)
+    scratched = task.clear_rule(scratched, jnp.asarray(0.0), jnp.array([0.0, 0.0]), centre, yaw)
+    assert bool(scratched["scratched"]) and bool(scratched["cleared"][1])
+    assert float(scratched["max_press_force"]) == pytest.approx(wipe_board.SCRATCH_FORCE + 1.0)
+    everything = dict(scratched, cleared=jnp.ones(3, bool), wipe_steps=jnp.full(3, float(n)))
+    assert not bool(task.success(everything, None)) and float(task.progress(everything, None)) == 0.0
+
+
+def test_progress_and_success_follow_cells(rig):
+    task, model, scene = rig
+    info = _info(task, model, scene)
+    n = wipe_board.CLEAR_STEPS
+    assert float(task.progress(info, None)) == 0.0 and not bool(task.success(info, None))
+    lifted = dict(info, lifted=jnp.asarray(True))
+    assert float(task.progress(lifted, None)) == pytest.approx(0.1)
+    partial = dict(lifted, wipe_steps=jnp.array([n, 1.0, 0.0]), cleared=jnp.array([True, False, False]))
+    assert float(task.progress(partial, None)) == pytest.approx(0.1 + 0.9 * (1 + 1 / n) / 3)
+    assert not bool(task.success(partial, None))
+    done = dict(lifted, wipe_steps=jnp.array([n + 2.0, n, n]), cleared=jnp.ones(3, bool))
+    assert float(task.progress(done, None)) == pytest.approx(1.0) and bool(task.success(done, None))
+
+
+def _press_on_cell(task, model, scene, push):
+    """MuJoCo C physics: the eraser standing on cell 1, pushed down on its handle with ``push``
+    newtons for 1.5 s; -> (mjx.Data of the final state, felt compression in metres)."""
+    data = mujoco.MjData(model)
+    data.qpos[:] = np.asarray(task.init(jax.random.PRNGKey(1), model, scene).qpos)
+    for a in scene.arms:  # hold the arm where it is
+        data.ctrl[list(a.arm_actuator_ids)] = data.qpos[list(a.joint_qpos_adr[:7])]
+    mujoco.mj_forward(model, data)
+    cell = np.asarray(task.cell_centres_world(mjx.put_data(model, data)))[1]
+    adr = task.ids["eraser_adr"]
+    data.qpos[adr : adr + 3] = [cell[0], cell[1], data.qpos[task.ids["board_adr"][2]] + 0.001]
+    data.xfrc_applied[task.ids["eraser"], 2] = -push
+    for _ in range(300):
+        mujoco.mj_step(model, data)
+    mujoco.mj_forward(model, data)
+    return mjx.put_data(model, data), float(data.qpos[task.ids["spring_adr"]])
+
+
+def test_felt_spring_sets_the_force_and_update_info_applies_the_band(rig):
+    """Physics: pushes below, inside and above the band give the spring's force on the board, and
+    ``update_info`` (with the felt having slid since the last step) counts only the one in band."""
+    task, model, scene = rig
+    weight = 9.81 * sum(model.body_mass[b] for b in (task.ids["eraser"], task.ids["felt_body"]))
+    info0 = _info(task, model, scene)
+    results = {}
+    for push in (0.5, 4.0, 14.0, 40.0):
+        data, compression = _press_on_cell(task, model, scene, push)
+        felt = np.asarray(task.felt_xy(data))
+        info = dict(info0, last_xy=jnp.asarray(felt + [0.003, 0.0], jnp.float32))
+        info = task.update_info(info, data, jnp.zeros((1, 12)))
+        results[push] = (float(info["press_force"]), compression, np.asarray(info["wipe_steps"]), bool(info["scratched"]))
+        # All of the push and the weight go through the felt into the board.
+        assert results[push][0] == pytest.approx(push + weight, rel=0.02), push
+    # Below the travel the spring's law holds: preload + stiffness * compression (+ the felt's weight).
+    felt_weight = 9.81 * model.body_mass[task.ids["felt_body"]]
+    f, c = results[4.0][0], results[4.0][1]
+    assert f == pytest.approx(wipe_board.FELT_PRELOAD + wipe_board.FELT_STIFFNESS * c + felt_weight, rel=0.03)
+    np.testing.assert_array_equal(results[0.5][2], [0, 0, 0])  # too light
+    np.testing.assert_array_equal(results[4.0][2], [0, 1, 0])  # in band: one wipe step on cell 1
+    np.testing.assert_array_equal(results[14.0][2], [0, 0, 0])  # too hard: bottomed out
+    assert results[14.0][1] >= wipe_board.FELT_TRAVEL  # the felt bottomed out
+    assert not results[14.0][3] and results[40.0][3]  # scratched only past SCRATCH_FORCE
+    # The band lies strictly inside the spring's travel: it takes some compression to reach it,
+    # and it ends before the felt bottoms out.
+    top_of_travel = wipe_board.FELT_PRELOAD + wipe_board.FELT_STIFFNESS * wipe_board.FELT_TRAVEL + felt_weight
+    assert weight < wipe_board.FELT_PRELOAD + felt_weight < wipe_board.FORCE_LOW
+    assert wipe_board.FORCE_HIGH < top_of_travel < wipe_board.SCRATCH_FORCE
+
+
+@pytest.mark.slow
+def test_expert_success_rate_over_100_episodes():
+    env = env_lib.make_env(WipeBoard())
+    expert = make_expert(env)
+    run = make_expert_rollout(env, expert, env.task.episode_length, observe=False)
+    succ, peak = [], []
+    for start in range(0, 100, 20):
+        keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(start, start + 20))
+        _, traj = run(keys)
+        succ += list(np.asarray(traj.success[:, -1]))
+        peak += list(np.asarray(traj.info["max_press_force"][:, -1]))
+    rate = float(np.mean(succ))
+    print(f"wipe_board: expert success {rate:.2%} over {len(succ)} episodes; peak felt force {np.max(peak):.1f} N")
+    assert rate >= 0.9
+    assert np.max(peak) < wipe_board.SCRATCH_FORCE
