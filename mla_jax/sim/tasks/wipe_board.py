@@ -31,6 +31,14 @@ the handle with the table and the pads/hand, the knob with the pads/hand only (a
 what ``OBJECT_CONTACT_ATTRS`` would give: MJX evaluates 9 candidate pairs, where the default
 bits on all four geoms would give 19).
 
+The board is slippery: the felt/board contact is frictionless (condim 1 on both geoms; the
+felt/table contact keeps MuJoCo's max rule, condim 3 with the table's friction 1, so the eraser
+stands still on the table). With friction (0.15 to 0.6, condim 3) the light sprung felt
+stick-slipped on the board at the rig's solver settings (5 ms, 5 Newton iterations): the
+handle shook in the grip at tens of rad/s and was sometimes thrown out of it, in MuJoCo C as in
+MJX. Without friction the press force reaches the hand only along the approach axis, so the
+pads' tactile shear reads it directly.
+
 Clearing rule (``update_info``, once per control step): a marked cell accumulates one wipe
 step when, at the end of that control step, (a) the felt/board normal force is inside
 [``FORCE_LOW``, ``FORCE_HIGH``], (b) the felt's centre lies over the cell (board frame), and
@@ -92,8 +100,6 @@ ERASER_X = (0.42, 0.55)
 ERASER_SIDE_Y = (0.07, 0.15)
 ERASER_MAX_YAW = 0.4
 
-# The felt has priority, so its friction is used on the board and the table (instead of the max with their 1).
-_FELT_FRICTION = "0.6 0.005 0.0001"
 
 
 def _box(name, half, pos, rgba, extra):
@@ -113,11 +119,11 @@ def _fragment() -> str:
     )
     felt = _box(
         "eraser_felt", FELT_HALF, (0, 0, FELT_HALF[2]), (0.25, 0.25, 0.25, 1),
-        f'contype="2" conaffinity="9" condim="3" priority="1" friction="{_FELT_FRICTION}" mass="{FELT_MASS}"',
+        f'contype="2" conaffinity="9" condim="1" mass="{FELT_MASS}"',  # condim: see the module docstring
     )
     springref = -FELT_PRELOAD / FELT_STIFFNESS
     # The board's body origin is the centre of its top face; it collides with the felt only.
-    board = _box("board_surface", BOARD_HALF, (0, 0, -BOARD_HALF[2]), (0.95, 0.95, 0.95, 1), 'contype="8" conaffinity="0" condim="3"')
+    board = _box("board_surface", BOARD_HALF, (0, 0, -BOARD_HALF[2]), (0.95, 0.95, 0.95, 1), 'contype="8" conaffinity="0" condim="1"')
     cells = "".join(
         _box(f"board_cell{k}", (CELL_HALF, CELL_HALF, 0.0003), (c, 0, 0.0003), (0.15, 0.15, 0.15, 1), visual)
         for k, c in enumerate(CELL_CENTRES)
@@ -146,7 +152,7 @@ class WipeBoard:
     name = "wipe_board"
     num_arms = 1
     instruction = "wipe the marked cells off the board with the eraser"
-    episode_length = 120
+    episode_length = 90  # the expert is done by step 75 (100 keys), first success by step 68
 
     def __init__(self):
         self.objects = _fragment()
