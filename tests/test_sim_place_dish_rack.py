@@ -160,15 +160,17 @@ def test_success_when_standing_released_in_the_slot(env, settle_and_judge):
     rack_q = d.qpos[task.ids["rack_adr"] : task.ids["rack_adr"] + 3]
     init = task.init(jax.random.PRNGKey(3), env.mj_model, env.scene)
     np.testing.assert_allclose(rack_q, np.asarray(init.qpos)[task.ids["rack_adr"] : task.ids["rack_adr"] + 3], atol=1e-4)
-    assert bool(task.success(info, None))
+    assert bool(task.success(info, mjx.put_data(env.mj_model, d)))
 
 
 def test_no_success_off_the_slot_lying_flat_held_or_moving(env, settle_and_judge):
     task = env.task
     # Lying flat on the table, beside the rack.
     flat = lambda rack_pos, rmat: rack_pos + rmat @ np.array([0.0, 0.12, pdr.PLATE_HALF[2]])
-    info, _ = settle_and_judge(flat, lambda yaw: _common.yaw_quat(yaw).__array__())
-    assert not info["placed"] and not info["inserted"] and not bool(task.success(info, None))
+    info, d = settle_and_judge(flat, lambda yaw: np.asarray(_common.yaw_quat(yaw)))
+    assert not info["placed"] and not info["inserted"] and not bool(task.success(info, mjx.put_data(env.mj_model, d)))
+    # Placed earlier but knocked out of the slot since: no success.
+    assert not bool(task.success(dict(info, placed=jnp.asarray(True)), mjx.put_data(env.mj_model, d)))
     # Upright and still in the slot, but the pads still pinch it.
     info, _ = settle_and_judge(_in_slot, _upright_quat, grip=3.0)
     assert info["inserted"] and not info["placed"] and info["grip_force"] == pytest.approx(3.0)
@@ -185,16 +187,18 @@ def test_no_success_off_the_slot_lying_flat_held_or_moving(env, settle_and_judge
     assert info["inserted"] and not info["placed"]
 
 
-def test_progress_climbs_through_the_stages_and_success_is_the_last(env):
+def test_progress_climbs_through_the_stages_and_success_is_the_last(env, settle_and_judge):
     task = env.task
+    _, d = settle_and_judge(_in_slot, _upright_quat)
+    standing = mjx.put_data(env.mj_model, d)  # the board standing in the slot
     init = task.init(jax.random.PRNGKey(0), env.mj_model, env.scene)
     info = dict(init.info)
-    values = [float(task.progress(info, None))]
-    succ = [bool(task.success(info, None))]
+    values = [float(task.progress(info, standing))]
+    succ = [bool(task.success(info, standing))]
     for stage in ("lifted", "upright", "inserted", "touched", "placed"):
         info = dict(info, **{stage: jnp.asarray(True)})
-        values.append(float(task.progress(info, None)))
-        succ.append(bool(task.success(info, None)))
+        values.append(float(task.progress(info, standing)))
+        succ.append(bool(task.success(info, standing)))
     np.testing.assert_allclose(values, [0.0, 0.2, 0.4, 0.6, 0.8, 1.0], atol=1e-6)
     assert succ == [False] * 5 + [True]
 

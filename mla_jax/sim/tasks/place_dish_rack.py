@@ -1,14 +1,19 @@
 """Place a plate in a dish rack: grasp it by its rim, rotate it upright, insert it in the rack's
 slot until it touches the slot bottom, release it standing.
 
-Scene: a plate (a 12 x 12 x 0.8 cm board, 60 g) lying flat on the table, with a rim block
-(2 x 5 x 2.5 cm, 10 g) raised on one edge, the part a top-down gripper can pinch (the
-board's 8 mm thickness faces up, out of its reach); and a dish rack: a base (the slot
-bottom, 1 cm high) carrying two 4 cm walls 7 cm long that leave a 1.6 cm slot (4 mm of
-play on each side of the plate). Plate and rack lie on opposite sides of the workspace
-centre line (which side is random), at random positions and headings. Held by its rim and
-rolled a quarter turn about the gripper's closing axis, the plate stands vertical with its
-board hanging beside the fingers, ready to go down into the slot.
+Scene: a plate (a 12 x 12 x 0.8 cm board, 50 g) lying flat on the table, with a rim (15 g)
+raised on one edge, the part a top-down gripper can pinch (the board's 8 mm thickness faces
+up, out of its reach): a 2.8 cm thick bar the pads close on, in a notch between two end
+blocks and under a cap that overhangs the pads, so the held plate rests on the pads in
+every direction of load (MuJoCo's soft friction lets a load held by friction alone creep
+through the grip: a plain bar slipped out during the roll). And a dish rack: a base (the
+slot bottom, 1 cm high, 9 cm long) carrying two 4 cm walls 5 cm long that leave a 1.6 cm
+slot (4 mm of play on each side of the board). Plate and rack lie on opposite sides of the
+workspace centre line (which side is random), at random positions and headings. Held by
+its rim and rolled a quarter turn about the gripper's closing axis (Euler roll), the board
+hangs vertical beside the fingers, its bottom edge 6 cm under them, ready to go down into
+the slot. Released there it tips onto a wall top, about 11 degrees from vertical (the rim
+sits on one face), and stays.
 
 Frames: the plate's origin is the board's centre, local z its face normal, the rim on its
 -x edge. The rack's origin is the slot's centre on the table, local x along the slot.
@@ -25,7 +30,8 @@ force. Latched flags: ``lifted`` (board centre ``LIFT_HEIGHT`` above the table),
 ``upright`` (lifted with its face normal within ``UPRIGHT_TOL`` of horizontal),
 ``inserted`` (upright, inside the slot's bounds, its bottom edge below the wall tops),
 ``touched`` (inserted and ``bottom_force`` past ``TOUCH_FORCE``), ``placed`` (standing in
-the slot, down on its bottom, released by both pads and at rest). Success = ``placed``.
+the slot, down on its bottom, released by both pads and at rest). Success = ``placed``
+and the board still standing in the slot.
 """
 from __future__ import annotations
 
@@ -48,7 +54,7 @@ RIM_TOP = PLATE_HALF[2] + 2 * RIM_HALF[2]  # over the board's centre
 CAP_HALF = (RIM_HALF[0] + 0.005, RIM_HALF[1], 0.003)
 STOP_HALF = (RIM_HALF[0] + 0.004, 0.004, RIM_HALF[2])
 STOP_Y = 0.0155  # end-block centres: the notch between them is 2.3 cm for the 1.8 cm pads
-RIM_MASS = 0.015
+RIM_MASS = 0.015  # split over bar, cap and end blocks
 GRASP_POINT = (RIM_POS[0], 0.0, RIM_TOP - 0.0125)  # where the tcp closes: pad tops 2.5 mm under the cap
 
 BASE_HALF = (0.045, 0.02, 0.005)
@@ -120,7 +126,7 @@ class PlaceDishRack:
     name = "place_dish_rack"
     num_arms = 1
     instruction = "put the plate upright in the dish rack"
-    episode_length = 110
+    episode_length = 90
 
     def __init__(self):
         self.objects = objects_xml()
@@ -181,38 +187,43 @@ class PlaceDishRack:
         rot = data.xmat[ids["rack"]].reshape(3, 3)
         return rot.T @ (data.xpos[ids["plate"]] - data.xpos[ids["rack"]])
 
-    def conditions(self, data, tactile) -> dict:
-        """Instantaneous geometric tests on the plate (bool[] each)."""
+    def conditions(self, data) -> dict:
+        """Instantaneous tests on the board's pose and motion (bool[] each): ``upright``,
+        ``lifted``, ``in_slot`` (upright within the slot's bounds, bottom edge under the wall
+        tops), ``down`` (on the slot bottom, or leaning there), ``resting``."""
         ids = self.ids
         normal = _common.body_up(data, ids["plate"])
         upright = jnp.abs(normal[2]) < math.sin(UPRIGHT_TOL)
         rel = self.plate_in_rack(data)
         in_bounds = (jnp.abs(rel[0]) < WALL_HALF[0]) & (jnp.abs(rel[1]) < SLOT_GAP / 2)
         height = data.xpos[ids["plate"], 2]
-        lifted = height > PLATE_HALF[2] + LIFT_HEIGHT
-        in_slot = upright & in_bounds & (height - PLATE_HALF[1] < WALL_TOP)
-        down = height < BASE_TOP + PLATE_HALF[1] + 0.01
-        grip = jnp.maximum(tactile[0, 0], tactile[0, 6])
-        released = grip < RELEASE_FORCE
         dof = ids["plate_dof"]
         resting = (jnp.linalg.norm(data.qvel[dof : dof + 3]) < REST_SPEED) & (
             jnp.linalg.norm(data.qvel[dof + 3 : dof + 6]) < REST_SPIN
         )
-        return dict(upright=upright, lifted=lifted, in_slot=in_slot, down=down, released=released, resting=resting, grip=grip)
+        return dict(
+            upright=upright,
+            lifted=height > PLATE_HALF[2] + LIFT_HEIGHT,
+            in_slot=upright & in_bounds & (height - PLATE_HALF[1] < WALL_TOP),
+            down=height < BASE_TOP + PLATE_HALF[1] + 0.01,
+            resting=resting,
+        )
 
     def update_info(self, info, data, tactile):
         ids = self.ids
-        c = self.conditions(data, tactile)
+        c = self.conditions(data)
+        grip = jnp.maximum(tactile[0, 0], tactile[0, 6])
+        released = grip < RELEASE_FORCE
         force = _common.contact_normal_force(data, [ids["board"]], [ids["base"]])
         lifted = info["lifted"] | c["lifted"]
         upright = info["upright"] | (c["lifted"] & c["upright"])
         inserted = info["inserted"] | c["in_slot"]
         touched = info["touched"] | (c["in_slot"] & (force > TOUCH_FORCE))
-        placed = info["placed"] | (c["in_slot"] & c["down"] & c["released"] & c["resting"])
+        placed = info["placed"] | (c["in_slot"] & c["down"] & released & c["resting"])
         return {
             "bottom_force": force,
             "max_bottom_force": jnp.maximum(info["max_bottom_force"], force),
-            "grip_force": c["grip"],
+            "grip_force": grip,
             "lifted": lifted,
             "upright": upright,
             "inserted": inserted,
@@ -221,8 +232,9 @@ class PlaceDishRack:
         }
 
     def success(self, info, data):
-        del data
-        return info["placed"]
+        # Placed once, and still standing in the slot (not knocked out afterwards).
+        c = self.conditions(data)
+        return info["placed"] & c["in_slot"] & c["down"]
 
     def progress(self, info, data):
         del data
