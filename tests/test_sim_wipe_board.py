@@ -148,7 +148,8 @@ def test_progress_and_success_follow_cells(rig):
 
 def _press_on_cell(task, model, scene, push):
     """MuJoCo C physics: the eraser standing on cell 1, pushed down on its handle with ``push``
-    newtons for 1.5 s; -> (mjx.Data of the final state, felt compression in metres)."""
+    newtons for 1.5 s; -> (mjx.Data of the final state, felt compression in metres, how far the
+    board's top sank in metres)."""
     data = mujoco.MjData(model)
     data.qpos[:] = np.asarray(task.init(jax.random.PRNGKey(1), model, scene).qpos)
     for a in scene.arms:  # hold the arm where it is
@@ -157,11 +158,13 @@ def _press_on_cell(task, model, scene, push):
     cell = np.asarray(task.cell_centres_world(mjx.put_data(model, data)))[1]
     adr = task.ids["eraser_adr"]
     data.qpos[adr : adr + 3] = [cell[0], cell[1], data.qpos[task.ids["board_adr"][2]] + 0.001]
+    top = float(data.qpos[task.ids["board_adr"][2]])
     data.xfrc_applied[task.ids["eraser"], 2] = -push
     for _ in range(300):
         mujoco.mj_step(model, data)
     mujoco.mj_forward(model, data)
-    return mjx.put_data(model, data), float(data.qpos[task.ids["spring_adr"]])
+    sink = top - float(data.qpos[task.ids["board_adr"][2]])
+    return mjx.put_data(model, data), float(data.qpos[task.ids["spring_adr"]]), sink
 
 
 def test_felt_spring_sets_the_force_and_update_info_applies_the_band(rig):
@@ -172,7 +175,9 @@ def test_felt_spring_sets_the_force_and_update_info_applies_the_band(rig):
     info0 = _info(task, model, scene)
     results = {}
     for push in (0.5, 4.0, 14.0, 40.0):
-        data, compression = _press_on_cell(task, model, scene, push)
+        data, compression, sink = _press_on_cell(task, model, scene, push)
+        # The damped, gravity-compensated board holds: it sinks under 1 mm even under 40 N for 1.5 s.
+        assert 0.0 <= sink < (2e-4 if push <= 4.0 else 1e-3), (push, sink)
         felt = np.asarray(task.felt_xy(data))
         info = dict(info0, last_xy=jnp.asarray(felt + [0.003, 0.0], jnp.float32))
         info = task.update_info(info, data, jnp.zeros((1, 12)))

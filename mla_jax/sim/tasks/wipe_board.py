@@ -35,9 +35,9 @@ The board is slippery: the felt/board contact is frictionless (condim 1 on both 
 felt/table contact keeps MuJoCo's max rule, condim 3 with the table's friction 1, so the eraser
 stands still on the table). With friction (0.15 to 0.6, condim 3) the light sprung felt
 stick-slipped on the board at the rig's solver settings (5 ms, 5 Newton iterations): the
-handle shook in the grip at tens of rad/s and was sometimes thrown out of it, in MuJoCo C as in
-MJX. Without friction the press force reaches the hand only along the approach axis, so the
-pads' tactile shear reads it directly.
+handle shook in the grip at tens of rad/s in MuJoCo C (which diverged at friction 0.15), and
+in MJX it was once thrown out of the grip in 100 expert episodes. Without friction the press force reaches the hand only along the approach axis: the two
+pads' tangential tactile forces sum to the press force minus the eraser's weight (0.78 N).
 
 Clearing rule (``update_info``, once per control step): a marked cell accumulates one wipe
 step when, at the end of that control step, (a) the felt/board normal force is inside
