@@ -27,6 +27,7 @@ from mla_jax.sim.experts.base import (  # noqa: F401  (the package's public API)
 EXPERT_MODULES = {
     "press_stamp": "mla_jax.sim.experts.press_stamp",
     "lift_fragile": "mla_jax.sim.experts.lift_fragile",
+    "wipe_board": "mla_jax.sim.experts.wipe_board",
 }
 
 
