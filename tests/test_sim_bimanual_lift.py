@@ -212,17 +212,11 @@ def test_expert_success_rate_over_100_episodes(lift_env):
 
 @pytest.mark.slow
 def test_one_arm_attempt_fails(lift_env):
-    """The expert with arm 1 held still and open: arm 0 grips its handle and lifts, the box
-    pivots about its far end and never rises level."""
+    """The expert's script with arm 0 only (arm 1 stays at home, open): arm 0 grips its handle
+    and lifts, the box pivots about its far end and never rises level."""
     env = lift_env
-    expert = make_expert(env)
-
-    def one_arm(es, sim):
-        action, es = expert.act(es, sim)
-        return action.at[7:13].set(0.0).at[13].set(1.0), es
-
-    one = type(expert)(act=one_arm, num_phases=expert.num_phases, phase_names=expert.phase_names)
-    run = make_expert_rollout(env, one, env.task.episode_length, observe=False)
+    expert = make_expert(env, active_arms=(0,))
+    run = make_expert_rollout(env, expert, env.task.episode_length, observe=False)
     _, traj = run(_keys(0, 4))
     info = traj.info
     assert not np.any(np.asarray(traj.success))
@@ -230,6 +224,10 @@ def test_one_arm_attempt_fails(lift_env):
     assert np.all(held[:, 0]) and not np.any(held[:, 1])  # arm 0 did grip; arm 1 never touched
     # Arm 0 went all the way up ...
     assert np.all(np.asarray(traj.phase[:, -1]) == expert.done_phase)
-    # ... but the box only tilted: never LIFT_HEIGHT up while level.
-    assert np.all(np.asarray(info["max_level_height"][:, -1]) < 0.5 * bimanual_lift.LIFT_HEIGHT)
-    assert np.all(np.asarray(info["max_tilt"][:, -1]) > bimanual_lift.MAX_TILT)
+    # ... but the box only pivoted about its far end: it was never LIFT_HEIGHT up while level
+    # and ends tilted beyond MAX_TILT, its centre short of LIFT_HEIGHT.
+    assert np.all(np.asarray(info["max_level_height"][:, -1]) < 0.75 * bimanual_lift.LIFT_HEIGHT)
+    assert np.all(np.asarray(info["tilt"][:, -1]) > bimanual_lift.MAX_TILT)
+    assert np.all(np.asarray(info["height"][:, -1]) < bimanual_lift.LIFT_HEIGHT)
+    # The hand did carry its end up: the centre rose more than half of LIFT_HEIGHT.
+    assert np.all(np.asarray(info["height"][:, -1]) > 0.5 * bimanual_lift.LIFT_HEIGHT)

@@ -2,6 +2,8 @@
 lift together while levelling the box."""
 from __future__ import annotations
 
+from typing import Sequence
+
 import jax.numpy as jnp
 
 from mla_jax.sim.env import RigEnv, SimState
@@ -16,14 +18,21 @@ LIFT_Z = task_mod.GRASP_Z + task_mod.BOX_HALF[2] + task_mod.LIFT_HEIGHT + 0.035 
 LEVEL_GAIN = 0.5  # per step, of the handles' height difference, taken off the higher hand's rise
 
 
-def make_expert(env: RigEnv) -> Expert:
+def make_expert(env: RigEnv, active_arms: Sequence[int] = (0, 1)) -> Expert:
     """Each arm goes above the handle on its side (arm 0, at y > 0, takes the handle at larger
     y), matches the box heading, descends and closes; once both hands read ``GRIP_CONFIRM`` on
     both pads (a force rule on the tactile normal forces) they rise together to ``LIFT_Z``,
-    the higher hand slowed by the handles' height difference so the box stays level."""
+    the higher hand slowed by the handles' height difference so the box stays level, and hold
+    there.
+
+    ``active_arms`` drives only those arms through the same script (the others stay at home,
+    open, and their readings are ignored): ``(0,)`` is a one-handed attempt."""
     names = ("above", "descend", "close", "lift", "done")
     arms = env.scene.arms
     body = env.scene.object_body_ids["box"]
+    active_arms = tuple(active_arms)
+    active = jnp.array([i in active_arms for i in range(len(arms))])
+    both = all(i in active_arms for i in range(len(arms)))
     local = jnp.array([[0.0, task_mod.HANDLE_OFFSET, task_mod.GRASP_Z], [0.0, -task_mod.HANDLE_OFFSET, task_mod.GRASP_Z]])
 
     def act(es: ExpertState, sim: SimState):
@@ -32,7 +41,7 @@ def make_expert(env: RigEnv) -> Expert:
         pos = jnp.stack([p for p, _ in poses])  # f32[2, 3]
         rpy = jnp.stack([r for _, r in poses])
         centre, rot = d.xpos[body], d.xmat[body].reshape(3, 3)
-        handles = centre + local @ rot.T  # f32[2, 3] world handle centres
+        handles = centre + local @ rot.T  # f32[2, 3] world grasp points on the two stems
         # Arm 0 stands at y = +0.3: it takes whichever handle lies at larger y.
         swap = handles[1, 1] > handles[0, 1]
         handles = jnp.where(swap, handles[::-1], handles)
@@ -40,7 +49,7 @@ def make_expert(env: RigEnv) -> Expert:
         target_yaw = jnp.where(es.phase <= 1, yaw, es.memory[0])
         grip = jnp.minimum(sim.tactile[:, 0], sim.tactile[:, 6])  # f32[2]
         # Levelling: the hand whose handle is higher rises slower.
-        dz = handles[:, 2] - jnp.mean(handles[:, 2])
+        dz = handles[:, 2] - jnp.mean(handles[:, 2]) if both else jnp.zeros(2)
         lift = jnp.stack([pos[:, 0], pos[:, 1], jnp.minimum(LIFT_Z, pos[:, 2] + 0.015 - LEVEL_GAIN * jnp.maximum(dz, 0.0))], 1)
         # Holding: the absolute lift height, so the arms' sag under the load is corrected each step
         # (a target at the measured pose would let it accumulate).
@@ -48,24 +57,27 @@ def make_expert(env: RigEnv) -> Expert:
         targets = jnp.stack([handles + jnp.array([0.0, 0.0, APPROACH]), handles, pos, lift, hold])  # f32[K, 2, 3]
         target = select(es.phase, targets)
         err = jnp.linalg.norm(target - pos, axis=1)  # f32[2]
-        yaw_ok = jnp.all(jnp.abs(wrap_angle(target_yaw - rpy[:, 2])) < 0.05)
+        all_ = lambda x: jnp.all(x | ~active)  # every active arm
+        yaw_ok = all_(jnp.abs(wrap_angle(target_yaw - rpy[:, 2])) < 0.05)
         exits = jnp.stack(
             [
-                jnp.all(err < 0.006) & yaw_ok,
-                jnp.all(err < 0.004),
-                ((es.timer >= 3) & jnp.all(grip >= GRIP_CONFIRM)) | (es.timer >= CLOSE_TIMEOUT),
-                jnp.all(jnp.abs(pos[:, 2] - LIFT_Z) < 0.01),
+                all_(err < 0.006) & yaw_ok,
+                all_(err < 0.004),
+                ((es.timer >= 3) & all_(grip >= GRIP_CONFIRM)) | (es.timer >= CLOSE_TIMEOUT),
+                all_(jnp.abs(pos[:, 2] - LIFT_Z) < 0.01),
                 jnp.zeros((), bool),
             ]
         )
         grips = jnp.array([1.0, 1.0, 0.0, 0.0, 0.0])
         speeds = jnp.array([0.04, 0.015, 0.0, 0.015, 0.01])
+        idle = jnp.zeros(7).at[6].set(1.0)  # an inactive arm stays put, open
         action = jnp.concatenate(
             [
                 move_action(
                     pos[i], rpy[i], target[i], jnp.array([0.0, 0.0, target_yaw]),
                     select(es.phase, grips), select(es.phase, speeds),
                 )
+                if i in active_arms else idle
                 for i in range(len(arms))
             ]
         )

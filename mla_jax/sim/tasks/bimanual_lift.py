@@ -64,7 +64,7 @@ class BimanualLift:
     name = "bimanual_lift"
     num_arms = 2
     instruction = "lift the long box with both hands and keep it level"
-    episode_length = 45
+    episode_length = 40
 
     def __init__(self):
         wood = (0.62, 0.45, 0.25, 1)
@@ -82,11 +82,7 @@ class BimanualLift:
     def bind(self, model, scene):
         """Resolves the ids this task reads (static ints); called by ``init``."""
         b = scene.object_body_ids["box"]
-        gid = lambda n: int(model.geom(n).id)
-        self._bound = dict(
-            body=b, adr=_common.free_joint_qpos_adr(model, b),
-            stems=(gid("box_stem0"), gid("box_stem1")),
-        )
+        self._bound = dict(body=b, adr=_common.free_joint_qpos_adr(model, b))
         return self._bound
 
     @property
