@@ -28,6 +28,7 @@ EXPERT_MODULES = {
     "press_stamp": "mla_jax.sim.experts.press_stamp",
     "lift_fragile": "mla_jax.sim.experts.lift_fragile",
     "wipe_board": "mla_jax.sim.experts.wipe_board",
+    "place_dish_rack": "mla_jax.sim.experts.place_dish_rack",
 }
 
 

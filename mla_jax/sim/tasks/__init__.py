@@ -7,6 +7,8 @@ in [0, 1]. Its scripted expert is ``mla_jax.sim.experts.make_expert(env)``.
 
 * ``press_stamp``: pick a stamp, press it on paper past a contact-force threshold, lift it.
 * ``lift_fragile``: lift a box that breaks if either pad's normal force exceeds a limit.
+* ``place_dish_rack``: pinch a plate's rim, roll it upright, insert it in a rack slot until it
+  touches the bottom, release it standing.
 * ``wipe_board``: pick a sprung eraser and wipe a row of marked cells; a cell clears only while
   the felt slides over it with a contact force inside [3, 8] N.
 """
@@ -18,6 +20,7 @@ _TASKS = {
     "press_stamp": ("mla_jax.sim.tasks.press_stamp", "PressStamp"),
     "lift_fragile": ("mla_jax.sim.tasks.lift_fragile", "LiftFragile"),
     "wipe_board": ("mla_jax.sim.tasks.wipe_board", "WipeBoard"),
+    "place_dish_rack": ("mla_jax.sim.tasks.place_dish_rack", "PlaceDishRack"),
 }
 TASK_NAMES = tuple(_TASKS)
 
