@@ -29,6 +29,7 @@ EXPERT_MODULES = {
     "lift_fragile": "mla_jax.sim.experts.lift_fragile",
     "wipe_board": "mla_jax.sim.experts.wipe_board",
     "place_dish_rack": "mla_jax.sim.experts.place_dish_rack",
+    "bimanual_lift": "mla_jax.sim.experts.bimanual_lift",
 }
 
 

@@ -7,10 +7,12 @@ in [0, 1]. Its scripted expert is ``mla_jax.sim.experts.make_expert(env)``.
 
 * ``press_stamp``: pick a stamp, press it on paper past a contact-force threshold, lift it.
 * ``lift_fragile``: lift a box that breaks if either pad's normal force exceeds a limit.
-* ``place_dish_rack``: pinch a plate's rim, roll it upright, insert it in a rack slot until it
-  touches the bottom, release it standing.
 * ``wipe_board``: pick a sprung eraser and wipe a row of marked cells; a cell clears only while
   the felt slides over it with a contact force inside [3, 8] N.
+* ``place_dish_rack``: pinch a plate's rim, roll it upright, insert it in a rack slot until it
+  touches the bottom, release it standing.
+* ``bimanual_lift`` (two arms): lift a long 1.5 kg box by its end handles and keep it level
+  (one hand cannot: the box pivots about its far end).
 """
 from __future__ import annotations
 
@@ -21,6 +23,7 @@ _TASKS = {
     "lift_fragile": ("mla_jax.sim.tasks.lift_fragile", "LiftFragile"),
     "wipe_board": ("mla_jax.sim.tasks.wipe_board", "WipeBoard"),
     "place_dish_rack": ("mla_jax.sim.tasks.place_dish_rack", "PlaceDishRack"),
+    "bimanual_lift": ("mla_jax.sim.tasks.bimanual_lift", "BimanualLift"),
 }
 TASK_NAMES = tuple(_TASKS)
 
