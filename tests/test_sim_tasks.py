@@ -139,8 +139,12 @@ def test_lift_fragile_full_grip_breaks_the_box():
     assert float(task.progress(info, data)) == 0.0
 
 
+# Tasks whose own test file runs this check with task-specific assertions added.
+OWN_100_EPISODE_CHECK = {"wipe_board", "place_dish_rack", "bimanual_lift"}
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("name", TASK_NAMES)
+@pytest.mark.parametrize("name", [n for n in TASK_NAMES if n not in OWN_100_EPISODE_CHECK])
 def test_expert_success_rate_over_100_episodes(name):
     env = env_lib.make_env(get_task(name))
     expert = experts.make_expert(env)
