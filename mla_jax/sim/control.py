@@ -14,6 +14,10 @@ The joint targets come from a few Gauss-Newton steps of damped least squares,
 re-linearised at each step by re-running MJX kinematics on the candidate posture, so a
 5 cm move lands within about a millimetre instead of the few millimetres of one linear step.
 Targets are clipped to the joint limits and fed to the arm's position servos.
+
+Since targets are relative to the measured pose, a zero action under load lets the arm sag a
+little further each step (about 0.5 mm per step holding half of a 1.5 kg box): experts that
+hold a load steer to absolute poses (see ``mla_jax.sim.experts.bimanual_lift``).
 """
 from __future__ import annotations
 

@@ -12,7 +12,10 @@ Arm: the public Franka Panda kinematic chain (link offsets, joint axes and limit
 and inertias of menagerie's ``panda.xml``) with a few visual capsules per link. The links
 carry ``gravcomp="1"`` so the joint position servos track without gravity sag, which keeps
 differential IK accurate. The hand carries two fingers on slide joints (0 to 0.04 m each),
-coupled by a joint equality, driven by one position actuator on the first finger.
+coupled by a joint equality, driven by one position actuator on the first finger. The coupling
+splits the servo's force between the pads (about 8 N each at full close), and MuJoCo's soft
+friction lets a load held by friction alone creep through the grip (mm/s under a few newtons):
+tasks whose objects must stay put in the hand give them a cap or notch that rests on the pads.
 
 Fingertip pads (the tactile sensors) are thin boxes ``arm{i}_left_pad`` / ``arm{i}_right_pad``
 on the inner finger faces, each with a site of the same name on the pad's contact face whose
@@ -31,7 +34,8 @@ step): contype/conaffinity bits are
     arm links    contype 0  conaffinity 0   (visual only)
 
 so the only pairs are pad/hand <-> object, object <-> table and object <-> object. Objects
-given as an XML fragment must use the same bits (``OBJECT_CONTACT_ATTRS``).
+given as an XML fragment use the same bits (``OBJECT_CONTACT_ATTRS``) or a subset: a geom
+that only needs to touch the pads can drop the table and object bits, which removes pairs.
 
 Physics (chosen for MJX on CPU, as in mujoco_playground's Panda scenes): timestep 5 ms,
 ``implicitfast`` integrator (stable with the stiff, damped position servos), Newton solver
