@@ -6,5 +6,5 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/install.sh
 python train.py --config configs/sft.py --config.steps=300 --config.save_every=100 \
-  --config.workdir=runs/quickstart "$@"
+  --config.workdir=runs/quickstart --config.data.demo_tasks=press_stamp,lift_fragile "$@"
 python evaluate.py --checkpoint runs/quickstart --tasks press_stamp,lift_fragile --episodes 8 --batch 8
