@@ -10,11 +10,15 @@ Measures, each as the median of ``--repeats`` timed runs after one compile:
     at B = 256;
   * rendering: ``jit(vmap(env.observe))`` (64x64 RGB-D ray cast + point cloud FPS to 1024 +
     tactile) frames per second, and the render alone;
-  * JIT compile time of each function.
+  * JIT compile time of each function, and per rig task (``--tasks``): the compile time of one
+    control step and of the expert rollout that ``make_demos`` runs (a whole episode of
+    expert + physics + rendering for ``--task-batch`` environments), with that rollout's
+    control steps per second once compiled.
 Ratios are per core: MJX steps/s divided by the machine's core count (XLA's CPU backend
 may use them all) against C's single-thread steps/s.
 
     python bench/bench_sim.py [--steps 50] [--repeats 3] [--batches 1,16,64,256] [--skip-control] [--skip-render]
+                              [--tasks all|press_stamp,...] [--task-batch 16] [--only-tasks]
 
 Each measurement is printed as a JSON line when done; the full summary comes last.
 """
@@ -64,8 +68,14 @@ def main():
     ap.add_argument("--render-batch", type=int, default=16)
     ap.add_argument("--skip-control", action="store_true")
     ap.add_argument("--skip-render", action="store_true")
+    ap.add_argument("--tasks", default="", help="'all' or comma-separated rig tasks to time compiles for")
+    ap.add_argument("--task-batch", type=int, default=16)
+    ap.add_argument("--only-tasks", action="store_true", help="skip the physics/control/render rows")
     args = ap.parse_args()
     cores = os.cpu_count() or 1
+    if args.only_tasks:
+        print(json.dumps({"cores": cores, "tasks": task_compile_times(args)}, indent=1))
+        return
     cube = ObjectSpec("cube", [GeomSpec("box", (0.02, 0.02, 0.02), mass=0.1)], pos=(0.5, 0.0, 0.02))
     env = make_env(FreeTask([cube]))
     m, mx = env.mj_model, env.mjx_model
@@ -151,7 +161,40 @@ def main():
     fn, t_compile = _compile(render, states)
     t = _timed(lambda: fn(states), args.repeats)
     results[f"render_only_B{b}"] = {"frames_per_s": b / t, "compile_s": t_compile}
+    print(json.dumps({k: results[k] for k in (f"observe_B{b}", f"render_only_B{b}")}), flush=True)
+    if args.tasks:
+        results["tasks"] = task_compile_times(args)
     print(json.dumps(results, indent=1))
+
+
+def task_compile_times(args) -> dict:
+    """Per task: compile time of one batched control step and of the expert's episode rollout."""
+    from mla_jax.sim.experts import make_expert, make_expert_rollout
+    from mla_jax.sim.tasks import TASK_NAMES, get_task
+
+    names = TASK_NAMES if args.tasks == "all" else [t for t in args.tasks.split(",") if t]
+    out = {}
+    b = args.task_batch
+    for name in names:
+        env = make_env(get_task(name))
+        keys = jax.random.split(jax.random.PRNGKey(0), b)
+        states = jax.vmap(env.reset)(keys)
+        actions = jnp.zeros((b, env.action_dim))
+        _, t_step = _compile(jax.vmap(env.step), states, actions)
+        rollout = make_expert_rollout(env, make_expert(env), env.episode_length, observe=True)
+        t = time.perf_counter()
+        compiled = rollout.lower(keys).compile()
+        t_rollout = time.perf_counter() - t
+        t_run = _timed(lambda: compiled(keys), 1)
+        out[name] = {
+            "num_arms": env.num_arms,
+            "episode_length": env.episode_length,
+            "step_compile_s": t_step,
+            "expert_rollout_compile_s": t_rollout,
+            "expert_rollout_control_steps_per_s": b * env.episode_length / t_run,
+        }
+        print(json.dumps({f"task_{name}_B{b}": out[name]}), flush=True)
+    return out
 
 
 if __name__ == "__main__":
