@@ -57,10 +57,11 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 
 def load_bundle(checkpoint: pathlib.Path, task_name: str) -> rollout.PolicyBundle:
-    from mla_jax.training.checkpoints import load_checkpoint, trained_inputs
+    from mla_jax.training.checkpoints import load_policy_checkpoint
 
-    config, params, stats, tokenizer = load_checkpoint(checkpoint)
-    if tokenizer is None:
+    ckpt = load_policy_checkpoint(checkpoint)
+    stats = ckpt.statistics
+    if ckpt.tokenizer is None:
         raise ValueError(f"checkpoint {checkpoint} carries no text tokenizer")
     dataset_stats = None
     if stats:
@@ -72,12 +73,12 @@ def load_bundle(checkpoint: pathlib.Path, task_name: str) -> rollout.PolicyBundl
                 )
             dataset_stats = next(iter(stats.values()))
     return rollout.PolicyBundle(
-        config=config,
-        params=params,
+        config=ckpt.config,
+        params=ckpt.params,
         action_bounds=None if dataset_stats is None else dataset_stats.action,
         state_bounds=None if dataset_stats is None else dataset_stats.state,
-        tokenizer=tokenizer,
-        inputs=trained_inputs(checkpoint),
+        tokenizer=ckpt.tokenizer,
+        inputs=ckpt.inputs,
     )
 
 

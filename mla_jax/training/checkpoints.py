@@ -12,6 +12,7 @@ people to read.
 """
 from __future__ import annotations
 
+import dataclasses
 import importlib
 import json
 import pathlib
@@ -147,24 +148,38 @@ def read_checkpoint(path, *, items=("params", "meta")) -> tuple[dict, int]:
     return {name: out[name] for name in items}, step
 
 
-def load_checkpoint(path) -> tuple[MLAConfig, Any, Any, Any]:
-    """For the evaluator: ``(MLAConfig, policy params, dataset statistics, text tokenizer)``.
+@dataclasses.dataclass(frozen=True)
+class PolicyCheckpoint:
+    """What a checkpoint holds for running its policy (one read of params and meta).
 
-    ``path``: a training workdir (its latest checkpoint) or one ``checkpoints/<step>`` folder.
-    ``params`` is the policy's ``{'params': ...}`` variables dict for ``MLAPolicy.apply`` /
-    ``sample_actions``; statistics are ``{dataset name: DatasetStatistics}`` or None.
+    params: the policy's ``{'params': ...}`` variables dict for ``MLAPolicy.apply`` /
+    ``sample_actions``; statistics: ``{dataset name: DatasetStatistics}`` or None;
+    inputs: the modalities it was trained on (its config's ``inputs``), None when the meta
+    records no training config.
     """
+
+    config: MLAConfig
+    params: Any
+    statistics: Any
+    tokenizer: Any
+    inputs: Optional[tuple]
+
+
+def load_policy_checkpoint(path) -> PolicyCheckpoint:
+    """``path``: a training workdir (its latest checkpoint) or one ``checkpoints/<step>`` folder."""
     out, _ = read_checkpoint(path)
     meta = out["meta"]
-    config = MLAConfig.from_dict(meta["model_config"])
-    params = {"params": out["params"]["policy"]}
-    return (config, params, _stats_from_json(meta.get("dataset_statistics")),
-            deserialize_tokenizer(meta.get("tokenizer")))
-
-
-def trained_inputs(path) -> Optional[tuple]:
-    """The modalities the checkpoint's policy was trained on (its config's ``inputs``), or None
-    for a checkpoint whose meta records no training config."""
-    meta = read_checkpoint(path, items=("meta",))[0]["meta"]
     inputs = (meta.get("train_config") or {}).get("inputs")
-    return None if inputs is None else tuple(inputs)
+    return PolicyCheckpoint(
+        config=MLAConfig.from_dict(meta["model_config"]),
+        params={"params": out["params"]["policy"]},
+        statistics=_stats_from_json(meta.get("dataset_statistics")),
+        tokenizer=deserialize_tokenizer(meta.get("tokenizer")),
+        inputs=None if inputs is None else tuple(inputs),
+    )
+
+
+def load_checkpoint(path) -> tuple[MLAConfig, Any, Any, Any]:
+    """``(MLAConfig, policy params, dataset statistics, text tokenizer)``: see ``load_policy_checkpoint``."""
+    ckpt = load_policy_checkpoint(path)
+    return ckpt.config, ckpt.params, ckpt.statistics, ckpt.tokenizer
