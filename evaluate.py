@@ -37,6 +37,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--batch", type=int, default=8, help="environments simulated at once")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--ddim-steps", type=int, default=None, help="default: the checkpoint's num_ddim_steps")
+    p.add_argument("--execute-steps", type=int, default=None,
+                   help="actions of each predicted chunk executed per policy call (default: the checkpoint's)")
     p.add_argument("--max-steps", type=int, default=None, help="control steps per episode (default: the task's)")
     p.add_argument("--videos", type=int, default=2, help="episodes per task saved as GIF with tactile traces")
     p.add_argument("--baseline", action="store_true", help="also time the Python-loop baseline on one batch")
@@ -79,6 +81,7 @@ def load_bundle(checkpoint: pathlib.Path, task_name: str) -> rollout.PolicyBundl
         state_bounds=None if dataset_stats is None else dataset_stats.state,
         tokenizer=ckpt.tokenizer,
         inputs=ckpt.inputs,
+        execute_steps=rollout.resolve_execute_steps(ckpt.execute_steps, ckpt.config.action_horizon),
     )
 
 
@@ -91,7 +94,8 @@ def controller_for(args, task, env, batch: int) -> rollout.Controller:
             f"checkpoint model has num_arms={bundle.config.num_arms}, task {task.name!r} has {env.num_arms}"
         )
     steps = args.ddim_steps or bundle.config.num_ddim_steps
-    return rollout.mla_policy_controller(bundle, env.instruction, batch, num_steps=steps)
+    return rollout.mla_policy_controller(bundle, env.instruction, batch, num_steps=steps,
+                                         execute_steps=args.execute_steps)
 
 
 def evaluate_task(args, name: str, out_dir: pathlib.Path) -> tuple[report_lib.TaskResult, dict]:

@@ -16,9 +16,10 @@ What runs where, per control step:
   ``env.tactile_window - 1`` substeps (their pad forces enter the tactile average) and once
   after the final forward (that copy is the step's state: it feeds ``update_info``, success,
   progress and the next observation).
-* JAX (each a separately jitted function of one environment, on the MJX copy): the
+* JAX (each a separately jitted function of one environment, on the MJX copy), once per
+  policy call (every ``controller.actions_per_call`` steps): the
   observation (``env.observe``: the camera is a JAX ray caster, the point cloud an FPS),
-  the policy, the IK (``control.ik_targets``), the pad-frame contact forces and tactile
+  the policy; every step: the IK (``control.ik_targets``), the pad-frame contact forces and tactile
   features, and the task's ``update_info`` / ``success`` / ``progress``.
 
 The episode's start is the rig's own ``env.reset(key)`` copied to C with ``mjx.get_data``,
@@ -55,7 +56,7 @@ class _CSteppedEnv:
         pads, sites = tactile_lib.arm_pad_ids(arms)
         self.reset = jax.jit(env.reset)
         self.observe = jax.jit(lambda s: _add_axis(env.observe(s))) if controller.observes else (lambda s: None)
-        self.act = jax.jit(lambda c, s, o, k: controller.act(c, _add_axis(s), o, k))
+        self.act = jax.jit(lambda c, s, o, k: controller.chunk(c, _add_axis(s), o, k))
         self.ik = jax.jit(lambda d, a: control.ik_targets(mx, d, arms, a[0]))
         self.pad_forces = jax.jit(lambda d: tactile_lib.pad_frame_forces(mx, d, pads, sites))
         self.finish = jax.jit(self._finish)
@@ -102,10 +103,12 @@ def run_mujoco_episode(stepper: _CSteppedEnv, controller: Controller, key: jax.A
     state = state.replace(data=stepper.put(mj_data))
     carry, first = controller.init(1), num_steps
     window = env.tactile_window - 1
+    k = controller.actions_per_call
     for t in range(num_steps):
-        policy_key, sub = jax.random.split(policy_key)
-        action, carry = stepper.act(carry, state, stepper.observe(state), sub)
-        arm_t, finger_t = stepper.ik(state.data, action)
+        if t % k == 0:  # a policy call covers the next k control steps (its action chunk)
+            policy_key, sub = jax.random.split(policy_key)
+            chunk, carry = stepper.act(carry, state, stepper.observe(state), sub)
+        arm_t, finger_t = stepper.ik(state.data, chunk[:, t % k])
         stepper.write_targets(mj_data, arm_t, finger_t)
         forces = []
         for s in range(env.substeps):

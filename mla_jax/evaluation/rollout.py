@@ -10,10 +10,14 @@ measured against, and a cross-check that both give the same outcomes
 (``mla_jax.evaluation.mujoco_loop`` is the other baseline, with MuJoCo C physics).
 
 A policy here is a ``Controller``: ``init(batch) -> carry`` and
-``act(carry, states, rig_obs, key) -> (f32[B, A*7] environment actions, carry)``;
-``mla_policy_controller`` builds one from a checkpoint's model (no carry), and
-``expert_controller`` wraps a task's scripted expert (its phase machine is the carry), so the
-harness itself can be tested against the experts' known success rates.
+``act(carry, states, rig_obs, key) -> (actions, carry)`` with actions f32[B, k, A*7], the next
+``k = actions_per_call`` environment actions (f32[B, A*7] when k = 1). The harnesses call it
+once every k control steps and execute its k actions open loop in between (receding-horizon
+action chunks, as Diffusion Policy and pi0 execute them), rendering only when the policy is
+called. ``mla_policy_controller`` builds one from a checkpoint's model (no carry; it executes
+the first k of its H predicted actions), and ``expert_controller`` wraps a task's scripted
+expert (its phase machine is the carry), so the harness itself can be tested against the
+experts' known success rates.
 """
 from __future__ import annotations
 
@@ -39,13 +43,31 @@ class Controller:
     """A batched closed-loop policy.
 
     init: ``batch_size -> carry`` (any pytree with leading axis B, or None);
-    act: ``(carry, states, rig_obs, key) -> (f32[B, A*7] actions, carry)``, pure and jittable.
+    act: ``(carry, states, rig_obs, key) -> (actions, carry)``, pure and jittable; actions are
+    f32[B, k, A*7] (or f32[B, A*7] when k = 1), executed over the next k control steps.
     observes: whether ``act`` reads ``rig_obs`` (when False, rendering is skipped).
+    actions_per_call: k, the control steps each call covers.
     """
 
     init: Callable[[int], Any]
     act: Callable[[Any, SimState, Optional[RigObservation], jax.Array], tuple]
     observes: bool = True
+    actions_per_call: int = 1
+
+    def __post_init__(self):
+        k = self.actions_per_call
+        if not isinstance(k, int) or isinstance(k, bool) or k < 1:
+            raise ValueError(f"Controller.actions_per_call must be a positive int, got {k!r}")
+
+    def chunk(self, carry, states, rig, key) -> tuple[jax.Array, Any]:
+        """``act`` with its actions as f32[B, k, A*7], checked against ``actions_per_call``."""
+        actions, carry = self.act(carry, states, rig, key)
+        if actions.ndim == 2:
+            actions = actions[:, None]
+        if actions.ndim != 3 or actions.shape[1] != self.actions_per_call:
+            raise ValueError(f"Controller.act returned actions of shape {actions.shape}; expected "
+                             f"[B, {self.actions_per_call}, A*7] (actions_per_call={self.actions_per_call})")
+        return actions, carry
 
 
 @flax.struct.dataclass
@@ -123,17 +145,29 @@ class PolicyBundle:
     state_bounds: Optional[Bounds]
     tokenizer: object  # mla_jax.tokenizers.TextTokenizer
     inputs: Optional[tuple] = None  # modalities it was trained on (None: all of config.modalities)
+    execute_steps: int = 1  # actions of each predicted chunk executed before the next call
+
+
+def resolve_execute_steps(execute_steps: Optional[int], action_horizon: int) -> int:
+    """The k actions of an H-step chunk to execute per call: ``execute_steps`` (0 or None: H // 2,
+    at least 1), checked to lie in [1, H]."""
+    k = int(execute_steps or max(1, action_horizon // 2))
+    if not 1 <= k <= action_horizon:
+        raise ValueError(f"execute_steps={k} must be in [1, action_horizon={action_horizon}]")
+    return k
 
 
 def mla_policy_controller(bundle: PolicyBundle, instruction: str, batch_size: Optional[int] = None,
-                          num_steps: int = 4) -> Controller:
-    """The MLA policy as a Controller: tokenize once, then per step KV-cached DDIM -> first action.
+                          num_steps: int = 4, execute_steps: Optional[int] = None) -> Controller:
+    """The MLA policy as a Controller: tokenize once, then per call KV-cached DDIM -> the first
+    ``execute_steps`` actions of the predicted chunk (default: the bundle's ``execute_steps``).
 
     The instruction's ids are broadcast to whatever batch the controller is called with;
     ``batch_size`` is accepted for symmetry with other controllers and not needed.
     """
     del batch_size
     cfg = bundle.config
+    k = resolve_execute_steps(execute_steps or bundle.execute_steps, cfg.action_horizon)
     # truncate as the training pipeline does (DataConfig.truncate_text), so the model sees the same ids
     tokens, mask = bundle.tokenizer.batch_encode([instruction], cfg.max_text_len, truncate=True)
     tokens, mask = jnp.asarray(tokens, jnp.int32), jnp.asarray(mask, bool)
@@ -145,12 +179,12 @@ def mla_policy_controller(bundle: PolicyBundle, instruction: str, batch_size: Op
         obs = rig_to_model_observation(rig, jnp.broadcast_to(tokens, (b,) + tokens.shape[1:]),
                                        jnp.broadcast_to(mask, (b,) + mask.shape[1:]), cfg, bundle.state_bounds,
                                        bundle.inputs)
-        normalized = sample_actions(model, bundle.params, obs, key, num_steps=num_steps)[:, 0]
+        normalized = sample_actions(model, bundle.params, obs, key, num_steps=num_steps)[:, :k]
         if bundle.action_bounds is not None:
             normalized = unnormalize(normalized, bundle.action_bounds)
         return normalized, carry
 
-    return Controller(init=lambda b: None, act=act, observes=True)
+    return Controller(init=lambda b: None, act=act, observes=True, actions_per_call=k)
 
 
 def expert_controller(env: RigEnv) -> Controller:
@@ -175,36 +209,55 @@ def _first_success_length(success_per_step: jax.Array) -> jax.Array:
     return jnp.where(success_per_step.any(axis=1), first, t).astype(jnp.int32)
 
 
+def _num_calls(horizon: int, k: int) -> int:
+    return -(-horizon // k)
+
+
 def make_fused_evaluation(env: RigEnv, controller: Controller, num_steps: Optional[int] = None, *,
                           record: bool = False):
-    """A jitted ``(keys [B] PRNG keys, policy_key) -> EpisodeOutcome`` for B environments."""
-    horizon = num_steps or env.episode_length
-    render = controller.observes or record
+    """A jitted ``(keys [B] PRNG keys, policy_key) -> EpisodeOutcome`` for B environments.
 
-    def body(carry, _):
-        states, policy_carry, key = carry
-        key, sub = jax.random.split(key)
-        rig = jax.vmap(env.observe)(states) if render else None
-        actions, policy_carry = controller.act(policy_carry, states, rig, sub)
-        nxt = jax.vmap(env.step)(states, actions)
+    An outer scan over policy calls (one render + one ``act`` each) runs an inner scan over the
+    call's k control steps; steps past the episode's horizon (when k does not divide it) leave
+    the state unchanged. With ``record`` every control step is rendered for the videos.
+    """
+    horizon = num_steps or env.episode_length
+    k = controller.actions_per_call
+    calls = _num_calls(horizon, k)
+    step_all = jax.vmap(env.step)
+
+    def control_step(states, inputs):
+        action, t = inputs
+        nxt = jax.lax.cond(t < horizon, lambda s: step_all(s, action), lambda s: s, states)
         out = (jax.vmap(env.success)(nxt), jax.vmap(env.progress)(nxt))
         if record:
+            rig = jax.vmap(env.observe)(states)
             out = out + (rig.image, rig.tactile)
-        return (nxt, policy_carry, key), out
+        return nxt, out
+
+    def call(carry, i):
+        states, policy_carry, key = carry
+        key, sub = jax.random.split(key)
+        rig = jax.vmap(env.observe)(states) if controller.observes else None
+        chunk, policy_carry = controller.chunk(policy_carry, states, rig, sub)
+        steps = i * k + jnp.arange(k)
+        states, outs = jax.lax.scan(control_step, states, (jnp.swapaxes(chunk, 0, 1), steps))
+        return (states, policy_carry, key), outs
 
     @jax.jit
     def run(keys: jax.Array, policy_key: jax.Array) -> EpisodeOutcome:
         states = jax.vmap(env.reset)(keys)
         carry0 = (states, controller.init(keys.shape[0]), policy_key)
-        (final, _, _), outs = jax.lax.scan(body, carry0, None, length=horizon)
-        succ = jnp.swapaxes(outs[0], 0, 1)
+        (final, _, _), outs = jax.lax.scan(call, carry0, jnp.arange(calls))
+        # [calls, k, B, ...] -> [B, horizon, ...]
+        per_step = [jnp.swapaxes(x.reshape((calls * k,) + x.shape[2:])[:horizon], 0, 1) for x in outs]
         frames = tactile = None
         if record:
-            frames, tactile = (jnp.swapaxes(x, 0, 1) for x in outs[2:])
+            frames, tactile = per_step[2:]
         return EpisodeOutcome(
             success=jax.vmap(env.success)(final),
             progress=jax.vmap(env.progress)(final),
-            length=_first_success_length(succ),
+            length=_first_success_length(per_step[0]),
             frames=frames,
             tactile=tactile,
         )
@@ -217,16 +270,18 @@ def make_python_loop(env: RigEnv, controller: Controller, num_steps: Optional[in
     and one control step at a time.
 
     Each piece (reset, observe, policy, step) is jitted on its own, once, as a robot's control
-    loop would call a policy; nothing is fused across steps or environments. Policy keys are
-    split as in the fused program, so a deterministic controller (a scripted expert) gives
-    identical outcomes; a sampling policy draws its noise per environment here.
+    loop would call a policy: the policy every k = ``actions_per_call`` steps, its actions
+    executed one per step. Nothing is fused across steps or environments. Policy keys are
+    split per call as in the fused program, so a deterministic controller (a scripted expert)
+    gives identical outcomes; a sampling policy draws its noise per environment here.
     """
     horizon = num_steps or env.episode_length
+    k = controller.actions_per_call
     add_axis = lambda tree: jax.tree_util.tree_map(lambda x: x[None], tree)
     reset = jax.jit(env.reset)
     observe = jax.jit(lambda s: add_axis(env.observe(s))) if controller.observes else (lambda s: None)
-    act = jax.jit(lambda c, s, o, k: controller.act(c, add_axis(s), o, k))
-    step = jax.jit(lambda s, a: env.step(s, a[0]))
+    act = jax.jit(lambda c, s, o, key: controller.chunk(c, add_axis(s), o, key))
+    step = jax.jit(env.step)
     success, progress = jax.jit(env.success), jax.jit(env.progress)
     split = jax.jit(jax.random.split)
 
@@ -235,9 +290,10 @@ def make_python_loop(env: RigEnv, controller: Controller, num_steps: Optional[in
         for i in range(keys.shape[0]):
             state, carry, key, first = reset(keys[i]), controller.init(1), policy_key, horizon
             for t in range(horizon):
-                key, sub = split(key)
-                action, carry = act(carry, state, observe(state), sub)
-                state = step(state, action)
+                if t % k == 0:
+                    key, sub = split(key)
+                    chunk, carry = act(carry, state, observe(state), sub)
+                state = step(state, chunk[0, t % k])
                 if first == horizon and bool(success(state)):
                     first = t + 1
             results["success"].append(bool(success(state)))

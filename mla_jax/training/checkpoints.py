@@ -155,7 +155,8 @@ class PolicyCheckpoint:
     params: the policy's ``{'params': ...}`` variables dict for ``MLAPolicy.apply`` /
     ``sample_actions``; statistics: ``{dataset name: DatasetStatistics}`` or None;
     inputs: the modalities it was trained on (its config's ``inputs``), None when the meta
-    records no training config.
+    records no training config; execute_steps: the actions of each predicted chunk to execute
+    per policy call (its config's ``eval.execute_steps``; 0 when not recorded: half the horizon).
     """
 
     config: MLAConfig
@@ -163,19 +164,22 @@ class PolicyCheckpoint:
     statistics: Any
     tokenizer: Any
     inputs: Optional[tuple]
+    execute_steps: int = 0
 
 
 def load_policy_checkpoint(path) -> PolicyCheckpoint:
     """``path``: a training workdir (its latest checkpoint) or one ``checkpoints/<step>`` folder."""
     out, _ = read_checkpoint(path)
     meta = out["meta"]
-    inputs = (meta.get("train_config") or {}).get("inputs")
+    train_config = meta.get("train_config") or {}
+    inputs = train_config.get("inputs")
     return PolicyCheckpoint(
         config=MLAConfig.from_dict(meta["model_config"]),
         params={"params": out["params"]["policy"]},
         statistics=_stats_from_json(meta.get("dataset_statistics")),
         tokenizer=deserialize_tokenizer(meta.get("tokenizer")),
         inputs=None if inputs is None else tuple(inputs),
+        execute_steps=int((train_config.get("eval") or {}).get("execute_steps", 0)),
     )
 
 

@@ -98,6 +98,11 @@ def default_config(stage: str) -> ml_collections.ConfigDict:
     c.data.anchors = ""  # '' | 'keyframes' | 'all'
     c.data.tokenizer = ""  # SentencePiece .model file; empty: byte-level (fits the tiny/small vocab)
 
+    # How the trained policy runs in closed loop (read back from the checkpoint by evaluate.py):
+    # each call predicts model.action_horizon actions and executes the first execute_steps of them.
+    c.eval = ml_collections.ConfigDict()
+    c.eval.execute_steps = 0  # 0: action_horizon // 2 (at least 1)
+
     c.mesh = ml_collections.ConfigDict()
     c.mesh.data = -1  # -1: all devices left after fsdp and tensor
     c.mesh.fsdp = 1
@@ -138,5 +143,9 @@ def validate(config: ml_collections.ConfigDict) -> None:
         raise ValueError(f"config.data.action_source={config.data.action_source!r}; '', 'recorded' or 'keyframe'")
     if config.data.anchors not in ("", "keyframes", "all"):
         raise ValueError(f"config.data.anchors={config.data.anchors!r}; '', 'keyframes' or 'all'")
+    h, k = int(config.model.action_horizon), int(config.eval.execute_steps)
+    if h < 1 or not 0 <= k <= h:
+        raise ValueError(f"config.eval.execute_steps={k} must be in [0, config.model.action_horizon={h}] "
+                         "(0: half the horizon)")
     if config.model.dtype not in ("float32", "bfloat16"):
         raise ValueError(f"config.model.dtype={config.model.dtype!r}; 'float32' or 'bfloat16'")
