@@ -82,6 +82,7 @@ def load_bundle(checkpoint: pathlib.Path, task_name: str) -> rollout.PolicyBundl
         tokenizer=ckpt.tokenizer,
         inputs=ckpt.inputs,
         execute_steps=rollout.resolve_execute_steps(ckpt.execute_steps, ckpt.config.action_horizon),
+        privileged_state=ckpt.privileged_state,
     )
 
 

@@ -28,6 +28,7 @@ def _rig_batch(rng, b=2, hw=64, n=256):
         fingertip_pos=jnp.zeros((b, 1, 3)),
         intrinsics=jnp.broadcast_to(jnp.asarray(k), (b, 3, 3)),
         extrinsics=jnp.broadcast_to(jnp.asarray(ext), (b, 4, 4)),
+        object_pose=jnp.zeros((b, 14)),
     )
 
 

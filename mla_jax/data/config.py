@@ -107,6 +107,8 @@ class DataConfig:
     shuffle_buffer: samples held by the shuffle buffer (0 disables sample shuffling).
     episode_shuffle_buffer: episodes held by the episode shuffle buffer.
     stats_cache_dir: where normalization statistics are cached; None uses ~/.cache/mla_jax/data_stats.
+    privileged_state: append the recorded object poses (the rig's ``observation/object_pose``) to the
+      robot state, for privileged policies that bypass perception.
     """
 
     datasets: Tuple[DatasetConfig, ...]
@@ -119,6 +121,7 @@ class DataConfig:
     shuffle_buffer: int = 2048
     episode_shuffle_buffer: int = 64
     stats_cache_dir: Optional[str] = None
+    privileged_state: bool = False
 
     def __post_init__(self):
         if not self.datasets:

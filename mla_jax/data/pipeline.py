@@ -46,7 +46,13 @@ def resolve_sources(ds_cfg: DatasetConfig):
 def _stats_transform(config: DataConfig, ds_cfg: DatasetConfig) -> dict:
     spec, source, anchors = resolve_sources(ds_cfg)
     return {"name": ds_cfg.name, "kind": spec.kind, "action_source": source, "anchors": anchors,
-            "rotation": config.rotation, "keyframes": dataclasses.asdict(config.keyframes)}
+            "rotation": config.rotation, "keyframes": dataclasses.asdict(config.keyframes),
+            "privileged_state": bool(config.privileged_state)}
+
+
+def _standardize(raw, name, spec, privileged: bool):
+    ep = std.standardize(raw, name, spec)
+    return std.with_privileged_state(ep) if privileged else ep
 
 
 def dataset_statistics(
@@ -81,7 +87,7 @@ def _compute_statistics(config, ds_cfg, builder, split, key) -> DatasetStatistic
     states: List[np.ndarray] = []
     episodes = 0
     for raw in reader.numpy_episodes(ds):
-        ep = std.standardize(raw, ds_cfg.name, spec)
+        ep = _standardize(raw, ds_cfg.name, spec, config.privileged_state)
         anchor_idx, actions, mask, _ = anchors_and_actions(ep, opts)
         acts.append(actions[:, 0][mask[:, 0]])
         if ep.state is not None:
@@ -114,6 +120,7 @@ def make_dataset(
     num_points: int,
     num_arms: int,
     action_horizon: int,
+    state_dim: Optional[int] = None,
     stage: str,
     process_index: Optional[int] = None,
     process_count: Optional[int] = None,
@@ -167,12 +174,14 @@ def make_dataset(
         opts = SampleOptions(
             stage=stage, image_size=image_size, num_points=num_points, num_arms=num_arms,
             action_horizon=action_horizon, action_source=source, anchors=anchors, rotation=config.rotation,
-            keyframes=config.keyframes, point_cloud=config.point_cloud, foreground=config.foreground)
+            keyframes=config.keyframes, point_cloud=config.point_cloud, foreground=config.foreground,
+            state_dim=state_dim)
         episodes = reader.episode_dataset(
             builder, reader.shard_split(split, process_index, process_count), keys=std.step_keys(spec),
             seed=seed + 7919 * i, shuffle=shuffle, episode_shuffle_buffer=config.episode_shuffle_buffer,
             repeat=repeat)
-        samples = _episodes_to_samples(episodes, ds_cfg.name, spec, statistics[ds_cfg.name], opts, errors)
+        samples = _episodes_to_samples(episodes, ds_cfg.name, spec, statistics[ds_cfg.name], opts, errors,
+                                       config.privileged_state)
         per_dataset.append((samples, ds_cfg.weight))
 
     ds = mixtures.sample_from_datasets([d for d, _ in per_dataset], [w for _, w in per_dataset], seed)
@@ -185,7 +194,8 @@ def make_dataset(
     return _batches(ds, text_tokenizer, config, stage, errors)
 
 
-def _episodes_to_samples(episodes, name, spec, stats, opts: SampleOptions, errors: list) -> tf.data.Dataset:
+def _episodes_to_samples(episodes, name, spec, stats, opts: SampleOptions, errors: list,
+                         privileged: bool = False) -> tf.data.Dataset:
     structure = episodes.element_spec
     keys = sample_keys(opts.stage)
     tout = [_DTYPES.get(k, tf.float32) for k in keys]
@@ -194,7 +204,7 @@ def _episodes_to_samples(episodes, name, spec, stats, opts: SampleOptions, error
         raw = tf.nest.pack_sequence_as(structure, list(flat))
         raw["episode_id"] = raw["episode_id"].decode() if isinstance(raw["episode_id"], bytes) else str(raw["episode_id"])
         try:
-            ep = std.standardize(raw, name, spec)
+            ep = _standardize(raw, name, spec, privileged)
             out = episode_samples(ep, stats, opts)
         except DataError as e:
             errors.append(e)
@@ -231,7 +241,7 @@ def _sample_shape(key: str, o: SampleOptions):
     s, n, a, h = o.image_size, o.num_points, o.num_arms, o.action_horizon
     shapes = {
         "image": (s, s, 3), "future_image": (s, s, 3), "future_foreground": (s, s),
-        "state": (a * STATE_DIM_PER_ARM,), "intrinsics": (3, 3), "extrinsics": (4, 4), "fingertip_pos": (a, 3),
+        "state": (o.state_dim or a * STATE_DIM_PER_ARM,), "intrinsics": (3, 3), "extrinsics": (4, 4), "fingertip_pos": (a, 3),
         "point_cloud": (n, 3), "future_point_cloud": (n, 3), "tactile": (a, TACTILE_DIM_PER_ARM),
         "future_tactile": (a, TACTILE_DIM_PER_ARM), "actions": (h, a * ACTION_DIM_PER_ARM), "action_mask": (h,),
     }

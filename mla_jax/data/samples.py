@@ -39,6 +39,7 @@ class SampleOptions:
     keyframes: KeyframeConfig = KeyframeConfig()
     point_cloud: PointCloudConfig = PointCloudConfig()
     foreground: ForegroundConfig = ForegroundConfig()
+    state_dim: Optional[int] = None  # the model's state width (None: num_arms * 7)
 
     def __post_init__(self):
         if self.stage not in STAGES:
@@ -94,10 +95,17 @@ def episode_samples(ep: Episode, stats: Optional[DatasetStatistics], opts: Sampl
         state = ep.state[anchors]
         if stats is not None and stats.state is not None:
             state = normalize(state, stats.state)
-        out["state"] = _pad_arms(state, arms, opts.num_arms, STATE_DIM_PER_ARM)
+        want = opts.state_dim or opts.num_arms * STATE_DIM_PER_ARM
+        if state.shape[-1] != arms * STATE_DIM_PER_ARM or want != opts.num_arms * STATE_DIM_PER_ARM:
+            if state.shape[-1] != want:  # a privileged state (object poses appended) is not padded per arm
+                raise DataError(f"state has {state.shape[-1]} values per frame, the model's state_dim is {want}",
+                                dataset=ep.dataset, episode=ep.episode_id, key="observation/state")
+            out["state"] = state.astype(np.float32)
+        else:
+            out["state"] = _pad_arms(state, arms, opts.num_arms, STATE_DIM_PER_ARM)
         out["state_present"] = np.ones(s, bool)
     else:
-        out["state"] = np.zeros((s, opts.num_arms * STATE_DIM_PER_ARM), np.float32)
+        out["state"] = np.zeros((s, opts.state_dim or opts.num_arms * STATE_DIM_PER_ARM), np.float32)
         out["state_present"] = np.zeros(s, bool)
     if ep.intrinsics is not None and ep.extrinsics is not None:
         out["intrinsics"] = resize_intrinsics(ep.intrinsics[anchors], (h, w), (opts.image_size, opts.image_size))

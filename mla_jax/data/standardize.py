@@ -32,7 +32,8 @@ class Episode:
     tactile: f32[T, A, 12]; state: f32[T, A*7]; action: f32[T, A*7] recorded per step;
     joint_vel: f32[T, J] arm joints (the keyframe 'stopped' rule); gripper: f32[T, A] the
     gripper signal for keyframes and keyframe-action targets; fingertip_pos: f32[T, A, 3];
-    intrinsics: f32[T, 3, 3]; extrinsics: f32[T, 4, 4] world -> camera.
+    intrinsics: f32[T, 3, 3]; extrinsics: f32[T, 4, 4] world -> camera; object_pose: f32[T, O*7]
+    the rig's privileged object poses (xyz + quaternion each).
     """
 
     dataset: str
@@ -50,6 +51,7 @@ class Episode:
     fingertip_pos: Optional[np.ndarray] = None
     intrinsics: Optional[np.ndarray] = None
     extrinsics: Optional[np.ndarray] = None
+    object_pose: Optional[np.ndarray] = None
 
     @property
     def length(self) -> int:
@@ -155,7 +157,25 @@ def standardize_rig(raw: Mapping[str, Any], spec: DatasetSpec) -> Episode:
         fingertip_pos=r.get("observation/fingertip_pos", (arms, 3), dtype=np.float32, finite=True),
         intrinsics=r.get("observation/intrinsics", (3, 3), dtype=np.float32, finite=True),
         extrinsics=r.get("observation/extrinsics", (4, 4), dtype=np.float32, finite=True),
+        object_pose=(r.get("observation/object_pose", (None,), dtype=np.float32, finite=True)
+                     if r.has("observation/object_pose") else None),
     )
+
+
+def with_privileged_state(ep: Episode) -> Episode:
+    """The episode with its object poses appended to the robot state: f32[T, A*7 + O*7].
+
+    For privileged policies (the state token then carries where the objects are); raises a
+    ``DataError`` naming ``observation/object_pose`` when the dataset does not record it.
+    """
+    if ep.object_pose is None:
+        raise DataError("privileged_state needs the object poses, which this dataset does not record "
+                        "(regenerate the demonstrations with mla_jax.sim.make_demos)",
+                        dataset=ep.dataset, episode=ep.episode_id, key="observation/object_pose")
+    if ep.state is None:
+        raise DataError("privileged_state needs the robot state", dataset=ep.dataset, episode=ep.episode_id,
+                        key="observation/state")
+    return dataclasses.replace(ep, state=np.concatenate([ep.state, ep.object_pose], axis=-1).astype(np.float32))
 
 
 def standardize_bridge(raw: Mapping[str, Any], spec: DatasetSpec) -> Episode:
@@ -231,7 +251,7 @@ def step_keys(spec: DatasetSpec) -> tuple:
     """
     if spec.kind == "mla_rig":
         obs = ("image", "depth", "point_cloud", "tactile", "state", "joint_vel", "fingertip_pos",
-               "intrinsics", "extrinsics")
+               "intrinsics", "extrinsics", "object_pose")
         return tuple(f"observation/{k}" for k in obs) + ("action", "language_instruction")
     keys = [f"observation/{spec.image_key}"] if spec.image_key else []
     if spec.kind == "bridge":

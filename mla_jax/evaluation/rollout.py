@@ -93,6 +93,7 @@ def rig_to_model_observation(
     config: MLAConfig,
     state_bounds: Optional[Bounds],
     inputs: Optional[Sequence[str]] = None,
+    privileged_state: bool = False,
 ) -> Observation:
     """Batched rig observation (leading axis B) -> the model's ``Observation``.
 
@@ -103,6 +104,8 @@ def rig_to_model_observation(
     ``inputs``: the modalities the policy was trained on (its training config's ``inputs``;
     None: all of ``config.modalities``); the others are zeroed and masked exactly as in
     training (``Observation.keep_only``), so a policy trained without tactile never sees it.
+    ``privileged_state``: the objects' poses are appended to the state (as the data pipeline's
+    ``DataConfig.privileged_state`` does) before normalization.
     """
     b, h, w, _ = rig.image.shape
     size = config.image_size
@@ -115,7 +118,8 @@ def rig_to_model_observation(
     if cloud.shape[1] != config.num_points:
         idx = farthest_point_sample(cloud, config.num_points)
         cloud = gather_points(cloud, idx)
-    state = rig.state if state_bounds is None else normalize(rig.state, state_bounds)
+    state = jnp.concatenate([rig.state, rig.object_pose], axis=-1) if privileged_state else rig.state
+    state = state if state_bounds is None else normalize(state, state_bounds)
     present = lambda name: jnp.full((b,), name in config.modalities, bool)
     obs = Observation(
         image=image,
@@ -146,6 +150,7 @@ class PolicyBundle:
     tokenizer: object  # mla_jax.tokenizers.TextTokenizer
     inputs: Optional[tuple] = None  # modalities it was trained on (None: all of config.modalities)
     execute_steps: int = 1  # actions of each predicted chunk executed before the next call
+    privileged_state: bool = False  # trained with the object poses appended to its state
 
 
 def resolve_execute_steps(execute_steps: Optional[int], action_horizon: int) -> int:
@@ -178,7 +183,7 @@ def mla_policy_controller(bundle: PolicyBundle, instruction: str, batch_size: Op
         b = rig.image.shape[0]
         obs = rig_to_model_observation(rig, jnp.broadcast_to(tokens, (b,) + tokens.shape[1:]),
                                        jnp.broadcast_to(mask, (b,) + mask.shape[1:]), cfg, bundle.state_bounds,
-                                       bundle.inputs)
+                                       bundle.inputs, bundle.privileged_state)
         normalized = sample_actions(model, bundle.params, obs, key, num_steps=num_steps)[:, :k]
         if bundle.action_bounds is not None:
             normalized = unnormalize(normalized, bundle.action_bounds)

@@ -57,6 +57,7 @@ class RigObservation:
     fingertip_pos: jax.Array  # f32[A, 3]
     intrinsics: jax.Array  # f32[3, 3]
     extrinsics: jax.Array  # f32[4, 4] world -> camera (OpenCV)
+    object_pose: jax.Array  # f32[O*7] each task object's world xyz + quaternion (privileged)
 
 
 @flax.struct.dataclass
@@ -113,6 +114,10 @@ class RigEnv:
     @property
     def num_arms(self) -> int:
         return self.scene.num_arms
+
+    @property
+    def num_objects(self) -> int:
+        return len(self.scene.object_body_ids)
 
     @property
     def action_dim(self) -> int:
@@ -208,6 +213,7 @@ class RigEnv:
             fingertip_pos=tips.astype(jnp.float32),
             intrinsics=jnp.asarray(camera_lib.intrinsics(cam)),
             extrinsics=camera_lib.extrinsics(d, scene.camera_ids[0]),
+            object_pose=object_pose(d, scene),
         )
 
     def success(self, state: SimState) -> jax.Array:
@@ -215,6 +221,19 @@ class RigEnv:
 
     def progress(self, state: SimState) -> jax.Array:
         return jnp.asarray(self.task.progress(state.info, state.data), jnp.float32)
+
+
+def object_pose(d: mjx.Data, scene: SceneInfo) -> jax.Array:
+    """The task objects' poses, in the scene's object order: f32[O*7] of xyz + quaternion (w, x, y, z).
+
+    A privileged observation (what a motion-capture system would give): a policy fed it in its
+    state can be trained and evaluated without perception.
+    """
+    ids = list(scene.object_body_ids.values())
+    if not ids:
+        return jnp.zeros((0,), jnp.float32)
+    ids = jnp.asarray(ids, jnp.int32)
+    return jnp.concatenate([d.xpos[ids], d.xquat[ids]], axis=1).reshape(-1).astype(jnp.float32)
 
 
 def _to_uint8(rgb: jax.Array) -> jax.Array:

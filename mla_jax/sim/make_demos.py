@@ -22,7 +22,7 @@ import numpy as np
 
 _OBS_KEYS = (
     "image", "wrist_image", "depth", "point_cloud", "tactile", "state",
-    "joint_pos", "joint_vel", "fingertip_pos", "intrinsics", "extrinsics",
+    "joint_pos", "joint_vel", "fingertip_pos", "intrinsics", "extrinsics", "object_pose",
 )
 SEED_STRIDE = 1_000_000
 
@@ -117,6 +117,7 @@ def generate_demos(task_name: str, num_episodes: int, out_dir, *, batch_size: in
         image_hw=(cam.height, cam.width),
         num_arms=task.num_arms,
         num_points=num_points,
+        num_objects=env.num_objects,
         overwrite=overwrite,
         description=f"Scripted-expert demonstrations of the MLA rig task {task_name!r}: {task.instruction}.",
         final_metadata=lambda: {

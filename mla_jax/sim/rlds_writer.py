@@ -52,8 +52,16 @@ def dataset_name(task: str) -> str:
     return f"{DATASET_PREFIX}{task}"
 
 
-def observation_layout(image_hw: tuple[int, int], num_arms: int, num_points: int = 1024) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
-    """Per-step observation shapes and dtypes, keyed by feature name (no leading time axis)."""
+OBJECT_POSE_DIM = 7  # per object: world position xyz and orientation quaternion (w, x, y, z)
+
+
+def observation_layout(image_hw: tuple[int, int], num_arms: int, num_points: int = 1024,
+                       num_objects: int = 0) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
+    """Per-step observation shapes and dtypes, keyed by feature name (no leading time axis).
+
+    ``num_objects`` > 0 adds ``object_pose`` f32[num_objects * 7]: the task objects' poses, a
+    privileged input (no real robot reads it) for policies that bypass perception.
+    """
     h, w = _check_hw(image_hw)
     a = _check_arms(num_arms)
     if int(num_points) <= 0:
@@ -71,15 +79,16 @@ def observation_layout(image_hw: tuple[int, int], num_arms: int, num_points: int
         "fingertip_pos": ((a, 3), np.dtype(np.float32)),
         "intrinsics": ((3, 3), np.dtype(np.float32)),
         "extrinsics": ((4, 4), np.dtype(np.float32)),
+        **({"object_pose": ((int(num_objects) * OBJECT_POSE_DIM,), np.dtype(np.float32))} if num_objects else {}),
     }
 
 
-def rlds_features(image_hw: tuple[int, int], num_arms: int, num_points: int = 1024):
+def rlds_features(image_hw: tuple[int, int], num_arms: int, num_points: int = 1024, num_objects: int = 0):
     """The TFDS ``FeaturesDict`` of one episode (the single definition of the on-disk schema)."""
     import tensorflow_datasets as tfds
 
     obs = {}
-    for key, (shape, dtype) in observation_layout(image_hw, num_arms, num_points).items():
+    for key, (shape, dtype) in observation_layout(image_hw, num_arms, num_points, num_objects).items():
         if dtype == np.uint8:
             obs[key] = tfds.features.Image(shape=shape, dtype=np.uint8, encoding_format="png")
         else:
@@ -122,6 +131,7 @@ def write_rlds_dataset(
     image_hw: tuple[int, int] = (64, 64),
     num_arms: int = 1,
     num_points: int = 1024,
+    num_objects: int = 0,
     overwrite: bool = False,
     description: str | None = None,
     final_metadata: Callable[[], Mapping[str, Any]] | None = None,
@@ -140,7 +150,7 @@ def write_rlds_dataset(
       successful episode).
 
     Extra keyword ``metadata`` (JSON-serialisable) is stored in ``info.metadata`` together
-    with the layout (``image_hw``, ``num_arms``, ``num_points``), episode counts and
+    with the layout (``image_hw``, ``num_arms``, ``num_points``, ``num_objects``), episode counts and
     ``wrist_image_present``; ``final_metadata()``, if given, is called once every episode
     has been consumed and its entries are added too (counts a lazy producer only knows at
     the end, such as dropped episodes). Raises ``FileExistsError`` if the dataset exists and not
@@ -151,7 +161,7 @@ def write_rlds_dataset(
 
     if not _NAME_RE.match(name):
         raise ValueError(f"dataset name must be snake_case ([a-z][a-z0-9_]*), got {name!r}")
-    layout = observation_layout(image_hw, num_arms, num_points)
+    layout = observation_layout(image_hw, num_arms, num_points, num_objects)
     try:
         json.dumps(metadata)
     except TypeError as err:
@@ -173,7 +183,7 @@ def write_rlds_dataset(
     class _RigBuilder(AdhocBuilder, skip_registration=True):
         def _info(self):
             info = super()._info()
-            info._metadata = _layout_metadata(stats, metadata, image_hw, num_arms, num_points)
+            info._metadata = _layout_metadata(stats, metadata, image_hw, num_arms, num_points, num_objects)
             return info
 
     tmp_root = Path(tempfile.mkdtemp(prefix=f".{name}.tmp-", dir=out_dir))
@@ -181,7 +191,7 @@ def write_rlds_dataset(
         builder = _RigBuilder(
             name=name,
             version=DATASET_VERSION,
-            features=rlds_features(image_hw, num_arms, num_points),
+            features=rlds_features(image_hw, num_arms, num_points, num_objects),
             split_datasets={SPLIT: examples},
             data_dir=str(tmp_root),
             description=description or f"MLA rig demonstrations ({name}).",
@@ -195,7 +205,7 @@ def write_rlds_dataset(
                 json.dumps(metadata)
             except TypeError as err:
                 raise ValueError(f"final_metadata() must be JSON-serialisable: {err}") from None
-        tfds.core.MetadataDict(_layout_metadata(stats, metadata, image_hw, num_arms, num_points)).save_metadata(
+        tfds.core.MetadataDict(_layout_metadata(stats, metadata, image_hw, num_arms, num_points, num_objects)).save_metadata(
             str(tmp_root / name / DATASET_VERSION)
         )
         _move_into_place(tmp_root / name / DATASET_VERSION, final, overwrite)
@@ -204,7 +214,7 @@ def write_rlds_dataset(
     return final
 
 
-def _layout_metadata(stats, metadata, image_hw, num_arms, num_points):
+def _layout_metadata(stats, metadata, image_hw, num_arms, num_points, num_objects):
     import tensorflow_datasets as tfds
 
     return tfds.core.MetadataDict(
@@ -213,6 +223,7 @@ def _layout_metadata(stats, metadata, image_hw, num_arms, num_points):
             "image_hw": [int(image_hw[0]), int(image_hw[1])],
             "num_arms": int(num_arms),
             "num_points": int(num_points),
+            "num_objects": int(num_objects),
             "num_episodes": stats["num_episodes"],
             "num_steps": stats["num_steps"],
             "num_success": stats["num_success"],

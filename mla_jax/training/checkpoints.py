@@ -165,6 +165,7 @@ class PolicyCheckpoint:
     tokenizer: Any
     inputs: Optional[tuple]
     execute_steps: int = 0
+    privileged_state: bool = False  # its config's data.privileged_state (object poses in the state)
 
 
 def load_policy_checkpoint(path) -> PolicyCheckpoint:
@@ -180,6 +181,7 @@ def load_policy_checkpoint(path) -> PolicyCheckpoint:
         tokenizer=deserialize_tokenizer(meta.get("tokenizer")),
         inputs=None if inputs is None else tuple(inputs),
         execute_steps=int((train_config.get("eval") or {}).get("execute_steps", 0)),
+        privileged_state=bool((train_config.get("data") or {}).get("privileged_state", False)),
     )
 
 

@@ -48,6 +48,7 @@ def default_config(stage: str) -> ml_collections.ConfigDict:
     c.model.remat = False
     c.model.num_arms = 1
     c.model.action_horizon = 1
+    c.model.state_dim = 0  # 0: 7 per arm; privileged policies add 7 per task object
     c.model.feature_block = 0  # 0: the preset's contrastive block
 
     c.inputs = STAGE_INPUTS[stage]
@@ -96,6 +97,7 @@ def default_config(stage: str) -> ml_collections.ConfigDict:
     # 'recorded' + 'all' trains a per-control-step policy on the demonstrations' own actions
     c.data.action_source = ""  # '' | 'recorded' | 'keyframe'
     c.data.anchors = ""  # '' | 'keyframes' | 'all'
+    c.data.privileged_state = False  # append the rig's object poses to the state (no perception needed)
     c.data.tokenizer = ""  # SentencePiece .model file; empty: byte-level (fits the tiny/small vocab)
 
     # How the trained policy runs in closed loop (read back from the checkpoint by evaluate.py):
@@ -122,8 +124,9 @@ def model_config(config: ml_collections.ConfigDict) -> MLAConfig:
     llama = {"dtype": m.dtype, "param_dtype": m.param_dtype, "remat": bool(m.remat)}
     if m.feature_block:
         llama["feature_block"] = int(m.feature_block)
+    extra = {"state_dim": int(m.state_dim)} if m.get("state_dim") else {}
     return mla_config(m.preset, llama_overrides=llama, num_arms=int(m.num_arms),
-                      action_horizon=int(m.action_horizon))
+                      action_horizon=int(m.action_horizon), **extra)
 
 
 def validate(config: ml_collections.ConfigDict) -> None:

@@ -134,7 +134,8 @@ def data_config(config, model: MLAConfig, dirs):
                                       action_source=config.data.action_source or None,
                                       anchors=config.data.anchors or None))
     return DataConfig(datasets=tuple(datasets), max_text_len=model.max_text_len,
-                      shuffle_buffer=int(config.data.shuffle_buffer))
+                      shuffle_buffer=int(config.data.shuffle_buffer),
+                      privileged_state=bool(config.data.privileged_state))
 
 
 def make_source(config, model: MLAConfig, *, start: int = 0, batch_size: Optional[int] = None,
@@ -163,7 +164,7 @@ def make_source(config, model: MLAConfig, *, start: int = 0, batch_size: Optiona
     it = iter(data_lib.make_dataset(
         dcfg, split="train", batch_size=per_process, seed=int(config.seed), text_tokenizer=tok,
         image_size=model.image_size, num_points=model.num_points, num_arms=model.num_arms,
-        action_horizon=model.action_horizon, stage=config.stage, process_index=process_index,
+        action_horizon=model.action_horizon, state_dim=model.state_dim, stage=config.stage, process_index=process_index,
         process_count=process_count, statistics=stats))
     # Deterministic skip: the pipeline is seeded, so dropping `start` batches reproduces the
     # position an interrupted run had reached.
