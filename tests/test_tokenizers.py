@@ -223,10 +223,10 @@ def test_state_tokenizer_single_token():
 
 
 def test_prompt_exact():
-    assert TextTokenizer.prompt("Pick up the Red block.") == (
+    assert TextTokenizer.byte_level().prompt("Pick up the Red block.") == (
         "In: What action should the robot take to pick up the Red block?\nOut:"
     )
-    assert TextTokenizer.prompt("  open the drawer!? ") == "In: What action should the robot take to open the drawer?\nOut:"
+    assert TextTokenizer.byte_level().prompt("  open the drawer!? ") == "In: What action should the robot take to open the drawer?\nOut:"
 
 
 def test_byte_level_round_trip_and_batch():
@@ -238,7 +238,7 @@ def test_byte_level_round_trip_and_batch():
     tokens, mask = tok.batch_encode(["insert the peg", "Wipe."], max_len=80)
     assert tokens.dtype == np.int32 and mask.dtype == bool and tokens.shape == (2, 80)
     p0 = "In: What action should the robot take to insert the peg?\nOut:"
-    assert mask[0].sum() == len(p0.encode()) and mask[1].sum() == len(TextTokenizer.prompt("Wipe.").encode())
+    assert mask[0].sum() == len(p0.encode()) and mask[1].sum() == len(TextTokenizer.byte_level().prompt("Wipe.").encode())
     assert tok.decode(tokens[0]) == p0
     assert np.all(tokens[~mask] == tok.pad_id) and np.all(mask[:, :1])
     assert not np.any(np.diff(mask.astype(int), axis=1) > 0)  # right-padded: no False -> True
@@ -290,7 +290,7 @@ def test_sentencepiece_path(tiny_sp_model, tmp_path):
     text = "pick up the red block"
     assert tok.encode(text) == ref.encode(text) and tok.decode(tok.encode(text)) == text
     tokens, mask = tok.batch_encode(["Pick up the red block.", "open the top drawer"], max_len=64)
-    p = TextTokenizer.prompt("Pick up the red block.")
+    p = TextTokenizer.byte_level().prompt("Pick up the red block.")
     n = len(ref.encode(p))
     np.testing.assert_array_equal(tokens[0, :n], ref.encode(p))
     assert mask[0].sum() == n and np.all(tokens[0, n:] == pieces)
@@ -307,3 +307,19 @@ def test_sentencepiece_bad_files(tmp_path):
     junk.write_bytes(b"not a model")
     with pytest.raises(ValueError, match="junk.model"):
         TextTokenizer.from_sentencepiece(junk)
+
+
+def test_bare_prompt_is_the_instruction_and_survives_serialisation(tmp_path):
+    from mla_jax.tokenizers.text import BARE_PROMPT
+
+    tok = TextTokenizer.byte_level(prompt_template=BARE_PROMPT)
+    assert tok.prompt("Press the stamp onto the paper.") == "press the stamp onto the paper"
+    tokens, mask = tok.batch_encode(["press the stamp onto the paper"], 40)
+    assert mask.sum() == 30 and tok.decode(tokens[0]) == "press the stamp onto the paper"
+    for restored in (TextTokenizer.from_json(tok.to_json()), TextTokenizer.load(tok.save(tmp_path))):
+        assert restored.prompt_template == BARE_PROMPT
+        np.testing.assert_array_equal(restored.batch_encode(["wipe"], 8)[0], tok.batch_encode(["wipe"], 8)[0])
+    # the default prompt is not written, so older readers still load the JSON
+    assert "prompt_template" not in TextTokenizer.byte_level().to_json()
+    with pytest.raises(ValueError, match="prompt_template must contain"):
+        TextTokenizer.byte_level(prompt_template="no slot")

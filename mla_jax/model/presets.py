@@ -4,6 +4,7 @@ Three presets share one config type:
 
 * ``tiny``  - unit tests; compiles in seconds.
 * ``small`` - CPU experiments on the rig's tasks.
+* ``rig``   - half the small preset's width, 4 blocks: rig policies trained on 2 CPU cores.
 * ``7b``    - the paper's LLaMA-2-7B shape. Its vocabulary is 32064: LLaMA-2's 32000 SentencePiece
   ids plus the specials of the official code (``<PAD>``, ``<BOD>``, ``<EOD>`` at 32000-32002), padded
   to a multiple of 64 as the official code pads its embedding table. It keeps the LM head, as the
@@ -109,6 +110,9 @@ _PRESETS = {
                  feature_block=1, max_seq_len=1024),
     "small": dict(vocab_size=512, d_model=256, num_layers=6, num_heads=8, num_kv_heads=4, mlp_dim=688,
                   feature_block=2, max_seq_len=1024),
+    # Sized for training rig policies on a 2-core CPU in an hour or two.
+    "rig": dict(vocab_size=512, d_model=128, num_layers=4, num_heads=4, num_kv_heads=2, mlp_dim=344,
+                feature_block=2, max_seq_len=512),
     "7b": dict(vocab_size=32064, d_model=4096, num_layers=32, num_heads=32, num_kv_heads=32, mlp_dim=11008,
                rms_eps=1e-5, rope_theta=1e4, feature_block=8, max_seq_len=2048, lm_head=True,
                scan_layers=True),

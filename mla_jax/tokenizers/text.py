@@ -1,6 +1,8 @@
 """Instruction tokenizer (plain Python / numpy): SentencePiece models or a file-free byte level.
 
-The prompt is OpenVLA's: ``In: What action should the robot take to {instruction}?\\nOut:``.
+The prompt is OpenVLA's by default: ``In: What action should the robot take to {instruction}?\\nOut:``;
+``prompt_template`` replaces it (``BARE_PROMPT`` = the instruction alone, which a byte-level
+tokenizer fits in far fewer slots: 30-51 bytes for the rig's instructions instead of 79-100).
 Token ids follow ``mla_jax.types``: ``batch_encode`` returns right-padded ids without BOS (the
 policy prepends it) and a mask that is True on real tokens.
 """
@@ -15,6 +17,8 @@ from typing import Iterable, Sequence
 import numpy as np
 
 PROMPT_TEMPLATE = "In: What action should the robot take to {instruction}?\nOut:"
+BARE_PROMPT = "{instruction}"
+PROMPTS = {"openvla": PROMPT_TEMPLATE, "bare": BARE_PROMPT}
 # Stripped from the end of an instruction so the template's "?" is the only final mark.
 _TRAILING = " \t\r\n.!?,;:"
 _FORMAT = "mla_jax.TextTokenizer"
@@ -47,7 +51,10 @@ class TextTokenizer:
     missing BOS / EOS pieces are appended the same way.
     """
 
-    def __init__(self, *, model_proto: bytes | None = None):
+    def __init__(self, *, model_proto: bytes | None = None, prompt_template: str = PROMPT_TEMPLATE):
+        if not isinstance(prompt_template, str) or prompt_template.count("{instruction}") != 1:
+            raise ValueError(f"prompt_template must contain '{{instruction}}' once, got {prompt_template!r}")
+        self.prompt_template = prompt_template
         self._proto = model_proto
         if model_proto is None:
             self._sp = None
@@ -78,20 +85,20 @@ class TextTokenizer:
     # ------------------------------------------------------------------ constructors
 
     @classmethod
-    def from_sentencepiece(cls, path: str | os.PathLike) -> "TextTokenizer":
+    def from_sentencepiece(cls, path: str | os.PathLike, *, prompt_template: str = PROMPT_TEMPLATE) -> "TextTokenizer":
         """Loads a SentencePiece ``.model`` file (e.g. LLaMA-2's ``tokenizer.model``)."""
         path = pathlib.Path(path)
         if not path.is_file():
             raise FileNotFoundError(f"SentencePiece model file not found: {path}")
         try:
-            return cls(model_proto=path.read_bytes())
+            return cls(model_proto=path.read_bytes(), prompt_template=prompt_template)
         except ValueError as err:
             raise ValueError(f"{path}: {err}") from err
 
     @classmethod
-    def byte_level(cls) -> "TextTokenizer":
+    def byte_level(cls, *, prompt_template: str = PROMPT_TEMPLATE) -> "TextTokenizer":
         """UTF-8 bytes as ids 3..258 after pad = 0, bos = 1, eos = 2 (vocab 259); needs no file."""
-        return cls(model_proto=None)
+        return cls(model_proto=None, prompt_template=prompt_template)
 
     # ------------------------------------------------------------------ properties
 
@@ -117,11 +124,10 @@ class TextTokenizer:
 
     # ------------------------------------------------------------------ encoding
 
-    @staticmethod
-    def prompt(instruction: str) -> str:
-        """``In: What action should the robot take to {instruction}?\\nOut:`` with the instruction
-        normalised by ``normalize_instruction``."""
-        return PROMPT_TEMPLATE.format(instruction=normalize_instruction(instruction))
+    def prompt(self, instruction: str) -> str:
+        """The tokenizer's ``prompt_template`` (default ``In: What action should the robot take to
+        {instruction}?\\nOut:``) with the instruction normalised by ``normalize_instruction``."""
+        return self.prompt_template.replace("{instruction}", normalize_instruction(instruction))
 
     def encode(self, text: str) -> list[int]:
         """Token ids of ``text`` (no BOS / EOS added)."""
@@ -174,6 +180,8 @@ class TextTokenizer:
     def to_json(self) -> str:
         """Self-contained JSON (a SentencePiece model is embedded as base64)."""
         data = {"format": _FORMAT, "version": 1, "kind": self.kind}
+        if self.prompt_template != PROMPT_TEMPLATE:
+            data["prompt_template"] = self.prompt_template
         if self._proto is not None:
             data["model_proto_base64"] = base64.b64encode(self._proto).decode("ascii")
         return json.dumps(data)
@@ -181,17 +189,20 @@ class TextTokenizer:
     @classmethod
     def from_json(cls, text: str) -> "TextTokenizer":
         data = _parse(text, "JSON text")
+        template = data.get("prompt_template", PROMPT_TEMPLATE)
         if data["kind"] == "byte_level":
-            return cls.byte_level()
+            return cls.byte_level(prompt_template=template)
         if "model_proto_base64" not in data:
             raise ValueError("sentencepiece tokenizer JSON lacks 'model_proto_base64'")
-        return cls(model_proto=base64.b64decode(data["model_proto_base64"]))
+        return cls(model_proto=base64.b64decode(data["model_proto_base64"]), prompt_template=template)
 
     def save(self, directory: str | os.PathLike) -> pathlib.Path:
         """Writes ``tokenizer.json`` (and ``tokenizer.model`` for SentencePiece) into ``directory``."""
         directory = pathlib.Path(directory)
         directory.mkdir(parents=True, exist_ok=True)
         data = {"format": _FORMAT, "version": 1, "kind": self.kind}
+        if self.prompt_template != PROMPT_TEMPLATE:
+            data["prompt_template"] = self.prompt_template
         if self._proto is not None:
             (directory / _MODEL_NAME).write_bytes(self._proto)
             data["model_file"] = _MODEL_NAME
@@ -206,13 +217,14 @@ class TextTokenizer:
         if not meta.is_file():
             raise FileNotFoundError(f"tokenizer metadata not found: {meta}")
         data = _parse(meta.read_text(), str(meta))
+        template = data.get("prompt_template", PROMPT_TEMPLATE)
         if data["kind"] == "byte_level":
-            return cls.byte_level()
-        return cls.from_sentencepiece(directory / data.get("model_file", _MODEL_NAME))
+            return cls.byte_level(prompt_template=template)
+        return cls.from_sentencepiece(directory / data.get("model_file", _MODEL_NAME), prompt_template=template)
 
     def __repr__(self) -> str:
         return (f"TextTokenizer(kind={self.kind!r}, vocab_size={self.vocab_size}, bos_id={self.bos_id}, "
-                f"eos_id={self.eos_id}, pad_id={self.pad_id})")
+                f"eos_id={self.eos_id}, pad_id={self.pad_id}, prompt_template={self.prompt_template!r})")
 
 
 def _parse(text: str, source: str) -> dict:

@@ -49,6 +49,9 @@ def default_config(stage: str) -> ml_collections.ConfigDict:
     c.model.num_arms = 1
     c.model.action_horizon = 1
     c.model.state_dim = 0  # 0: 7 per arm; privileged policies add 7 per task object
+    # token groups in the sequence; () keeps all four. Unlike `inputs` (which masks a fed-nothing
+    # modality but keeps its slots) this removes the slots and their tokenizer.
+    c.model.modalities = ()
     c.model.feature_block = 0  # 0: the preset's contrastive block
 
     c.inputs = STAGE_INPUTS[stage]
@@ -98,6 +101,9 @@ def default_config(stage: str) -> ml_collections.ConfigDict:
     c.data.action_source = ""  # '' | 'recorded' | 'keyframe'
     c.data.anchors = ""  # '' | 'keyframes' | 'all'
     c.data.privileged_state = False  # append the rig's object poses to the state (no perception needed)
+    # '': the preset's ('bare' for the rig preset, else 'openvla'); 'openvla': "In: What action should
+    # the robot take to ...?\nOut:"; 'bare': the instruction alone
+    c.data.prompt = ""
     c.data.tokenizer = ""  # SentencePiece .model file; empty: byte-level (fits the tiny/small vocab)
 
     # How the trained policy runs in closed loop (read back from the checkpoint by evaluate.py):
@@ -125,6 +131,8 @@ def model_config(config: ml_collections.ConfigDict) -> MLAConfig:
     if m.feature_block:
         llama["feature_block"] = int(m.feature_block)
     extra = {"state_dim": int(m.state_dim)} if m.get("state_dim") else {}
+    if m.get("modalities"):
+        extra["modalities"] = tuple(m.modalities)
     return mla_config(m.preset, llama_overrides=llama, num_arms=int(m.num_arms),
                       action_horizon=int(m.action_horizon), **extra)
 

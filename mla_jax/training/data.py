@@ -110,11 +110,18 @@ def default_demos(config, *, progress: bool = True) -> list[str]:
 
 
 def text_tokenizer(config, model: MLAConfig):
-    """SentencePiece from ``config.data.tokenizer`` (a .model file), else the byte-level one."""
-    from mla_jax.tokenizers.text import TextTokenizer
+    """SentencePiece from ``config.data.tokenizer`` (a .model file), else the byte-level one, with
+    the prompt ``config.data.prompt`` ('openvla' | 'bare')."""
+    from mla_jax.tokenizers.text import PROMPTS, TextTokenizer
 
+    # the rig preset's text slots hold the bare instruction, not OpenVLA's 49-byte wrapper
+    prompt = config.data.get("prompt", "") or ("bare" if config.model.preset == "rig" else "openvla")
+    if prompt not in PROMPTS:
+        raise ValueError(f"config.data.prompt={prompt!r}; choose one of {sorted(PROMPTS)}")
     path = config.data.tokenizer
-    tok = TextTokenizer.from_sentencepiece(path) if path else TextTokenizer.byte_level()
+    template = PROMPTS[prompt]
+    tok = (TextTokenizer.from_sentencepiece(path, prompt_template=template) if path
+           else TextTokenizer.byte_level(prompt_template=template))
     if tok.vocab_size > model.llama.vocab_size:
         raise ValueError(f"config.data.tokenizer: its vocabulary ({tok.vocab_size}) exceeds the model's "
                          f"llama.vocab_size ({model.llama.vocab_size}) for preset {config.model.preset!r}")
