@@ -1,0 +1,53 @@
+#!/usr/bin/env bash
+# The ladder of evidence that trained policies work in the rig, one rung per call:
+#   RUNG=privileged TASK=press_stamp bash scripts/ladder.sh   # object poses in the state, no perception
+#   RUNG=full       TASK=lift_fragile bash scripts/ladder.sh  # image, point cloud, tactile, state, text
+# Each rung: expert demonstrations (reused when present) -> SFT -> closed-loop evaluation on reset
+# keys that no demonstration used, with Wilson 95% intervals. Outputs under $OUT
+# (default runs/ladder/<rung>_<task>): train/ (checkpoints, metrics.jsonl), eval/report.json.
+# Extra arguments go to train.py (e.g. --config.steps=500).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+RUNG=${RUNG:-privileged}
+TASK=${TASK:-press_stamp}
+EPISODES=${EPISODES:-100}
+STEPS=${STEPS:-3000}
+BATCH=${BATCH:-64}
+HORIZON=${HORIZON:-8}
+EVAL_EPISODES=${EVAL_EPISODES:-50}
+EVAL_BATCH=${EVAL_BATCH:-25}
+DEMOS=${DEMOS:-runs/ladder/demos}
+OUT=${OUT:-runs/ladder/${RUNG}_${TASK}}
+
+data="$DEMOS/mla_rig_$TASK/1.0.0"
+if [ ! -f "$data/dataset_info.json" ]; then
+  python -m mla_jax.sim.make_demos --task "$TASK" --episodes "$EPISODES" --out "$DEMOS"
+fi
+
+common=(--config.workdir="$OUT/train" --config.steps="$STEPS" --config.batch_size="$BATCH"
+        --config.save_every=500 --config.log_every=50 --config.optimizer.warmup_steps=100
+        --config.data.dataset_dirs="$data" --config.data.action_source=recorded --config.data.anchors=all
+        --config.model.action_horizon="$HORIZON")
+case "$RUNG" in
+  privileged)
+    # The object poses (xyz + quaternion per task object) ride in the state token; the sequence
+    # holds only BOS, text, state and the action tokens.
+    objects=$(python -c "import json,sys; print(json.load(open(sys.argv[1])).get('num_objects', 0))" \
+              "$data/metadata.json" 2>/dev/null || echo 0)
+    if [ "$objects" = "0" ]; then
+      echo "$data records no object poses: regenerate it with mla_jax.sim.make_demos" >&2; exit 2
+    fi
+    arms=$(python -c "from mla_jax.sim.tasks import get_task; print(get_task('$TASK').num_arms)")
+    rung=(--config.model.preset=tiny --config.model.num_arms="$arms"
+          --config.model.state_dim=$((7 * arms + 7 * objects))
+          --config.model.modalities="('state',)" --config.inputs="('state',)"
+          --config.data.privileged_state=True --config.loss.contrastive_weight=0) ;;
+  full)
+    arms=$(python -c "from mla_jax.sim.tasks import get_task; print(get_task('$TASK').num_arms)")
+    rung=(--config.model.preset=rig --config.model.num_arms="$arms") ;;
+  *) echo "unknown RUNG=$RUNG (privileged | full)" >&2; exit 2 ;;
+esac
+
+python train.py --config configs/sft.py "${common[@]}" "${rung[@]}" "$@"
+python evaluate.py --checkpoint "$OUT/train" --tasks "$TASK" --episodes "$EVAL_EPISODES" \
+  --batch "$EVAL_BATCH" --out "$OUT/eval"
