@@ -37,13 +37,13 @@ case "$RUNG" in
     if [ "$objects" = "0" ]; then
       echo "$data records no object poses: regenerate it with mla_jax.sim.make_demos" >&2; exit 2
     fi
-    arms=$(python -c "from mla_jax.sim.tasks import get_task; print(get_task('$TASK').num_arms)")
+    arms=$(python -c "from mla_jax.sim.tasks import get_task; print(get_task('$TASK').num_arms)" 2>/dev/null | tail -n 1)
     rung=(--config.model.preset=tiny --config.model.num_arms="$arms"
           --config.model.state_dim=$((7 * arms + 7 * objects))
           --config.model.modalities="('state',)" --config.inputs="('state',)"
           --config.data.privileged_state=True --config.loss.contrastive_weight=0) ;;
   full)
-    arms=$(python -c "from mla_jax.sim.tasks import get_task; print(get_task('$TASK').num_arms)")
+    arms=$(python -c "from mla_jax.sim.tasks import get_task; print(get_task('$TASK').num_arms)" 2>/dev/null | tail -n 1)
     rung=(--config.model.preset=rig --config.model.num_arms="$arms") ;;
   *) echo "unknown RUNG=$RUNG (privileged | full)" >&2; exit 2 ;;
 esac

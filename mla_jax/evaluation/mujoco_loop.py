@@ -55,7 +55,8 @@ class _CSteppedEnv:
         m, mx, arms = env.mj_model, env.mjx_model, env.scene.arms
         pads, sites = tactile_lib.arm_pad_ids(arms)
         self.reset = jax.jit(env.reset)
-        self.observe = jax.jit(lambda s: _add_axis(env.observe(s))) if controller.observes else (lambda s: None)
+        self.observe = (jax.jit(lambda s: _add_axis(env.observe(s, render=controller.renders)))
+                        if controller.observes else (lambda s: None))
         self.act = jax.jit(lambda c, s, o, k: controller.chunk(c, _add_axis(s), o, k))
         self.ik = jax.jit(lambda d, a: control.ik_targets(mx, d, arms, a[0]))
         self.pad_forces = jax.jit(lambda d: tactile_lib.pad_frame_forces(mx, d, pads, sites))

@@ -45,7 +45,9 @@ class Controller:
     init: ``batch_size -> carry`` (any pytree with leading axis B, or None);
     act: ``(carry, states, rig_obs, key) -> (actions, carry)``, pure and jittable; actions are
     f32[B, k, A*7] (or f32[B, A*7] when k = 1), executed over the next k control steps.
-    observes: whether ``act`` reads ``rig_obs`` (when False, rendering is skipped).
+    observes: whether ``act`` reads ``rig_obs`` (when False, it gets None).
+    renders: whether it reads the camera fields of ``rig_obs`` (when False they are zeros and
+      no ray is cast: ``RigEnv.observe(render=False)``).
     actions_per_call: k, the control steps each call covers.
     """
 
@@ -53,6 +55,7 @@ class Controller:
     act: Callable[[Any, SimState, Optional[RigObservation], jax.Array], tuple]
     observes: bool = True
     actions_per_call: int = 1
+    renders: bool = True
 
     def __post_init__(self):
         k = self.actions_per_call
@@ -115,7 +118,9 @@ def rig_to_model_observation(
         image = jax.image.resize(image, (b, size, size, 3), "bilinear")
         intrinsics = jax.vmap(lambda k: _resize_intrinsics(k, (h, w), (size, size)))(intrinsics)
     cloud = rig.point_cloud
-    if cloud.shape[1] != config.num_points:
+    if "point_cloud" not in config.modalities:  # no slots to fill: skip the FPS
+        cloud = jnp.zeros((b, config.num_points, 3), jnp.float32)
+    elif cloud.shape[1] != config.num_points:
         idx = farthest_point_sample(cloud, config.num_points)
         cloud = gather_points(cloud, idx)
     state = jnp.concatenate([rig.state, rig.object_pose], axis=-1) if privileged_state else rig.state
@@ -189,7 +194,9 @@ def mla_policy_controller(bundle: PolicyBundle, instruction: str, batch_size: Op
             normalized = unnormalize(normalized, bundle.action_bounds)
         return normalized, carry
 
-    return Controller(init=lambda b: None, act=act, observes=True, actions_per_call=k)
+    seen = set(cfg.modalities) & set(bundle.inputs if bundle.inputs is not None else cfg.modalities)
+    renders = bool(seen & {"image", "point_cloud"})
+    return Controller(init=lambda b: None, act=act, observes=True, actions_per_call=k, renders=renders)
 
 
 def expert_controller(env: RigEnv) -> Controller:
@@ -243,7 +250,7 @@ def make_fused_evaluation(env: RigEnv, controller: Controller, num_steps: Option
     def call(carry, i):
         states, policy_carry, key = carry
         key, sub = jax.random.split(key)
-        rig = jax.vmap(env.observe)(states) if controller.observes else None
+        rig = jax.vmap(lambda s: env.observe(s, render=controller.renders))(states) if controller.observes else None
         chunk, policy_carry = controller.chunk(policy_carry, states, rig, sub)
         steps = i * k + jnp.arange(k)
         states, outs = jax.lax.scan(control_step, states, (jnp.swapaxes(chunk, 0, 1), steps))
@@ -284,7 +291,8 @@ def make_python_loop(env: RigEnv, controller: Controller, num_steps: Optional[in
     k = controller.actions_per_call
     add_axis = lambda tree: jax.tree_util.tree_map(lambda x: x[None], tree)
     reset = jax.jit(env.reset)
-    observe = jax.jit(lambda s: add_axis(env.observe(s))) if controller.observes else (lambda s: None)
+    observe = (jax.jit(lambda s: add_axis(env.observe(s, render=controller.renders))) if controller.observes
+               else (lambda s: None))
     act = jax.jit(lambda c, s, o, key: controller.chunk(c, add_axis(s), o, key))
     step = jax.jit(env.step)
     success, progress = jax.jit(env.success), jax.jit(env.progress)

@@ -179,13 +179,23 @@ class RigEnv:
         key, _ = jax.random.split(state.key)
         return SimState(data=d, step=state.step + 1, key=key, info=info, tactile=tac, pad_force=force)
 
-    def observe(self, state: SimState) -> RigObservation:
-        """Renders the cameras and reads the sensors (noise drawn from the state's key)."""
+    def observe(self, state: SimState, *, render: bool = True) -> RigObservation:
+        """Renders the cameras and reads the sensors (noise drawn from the state's key).
+
+        With ``render=False`` the camera fields (images, depth, point cloud) are zeros with
+        ``num_valid_points = 0`` and nothing is ray cast: for policies that read only the
+        proprioceptive, tactile or privileged fields.
+        """
         m, d, scene = self.mjx_model, state.data, self.scene
         cam = scene.main_camera
-        rgb, depth, points, geom_id = camera_lib.render(m, d, cam, scene.camera_ids[0])
-        cloud, n_valid = camera_lib.point_cloud(points, geom_id, self.num_points, self.workspace)
-        if len(scene.cameras) > 1:
+        if render:
+            rgb, depth, points, geom_id = camera_lib.render(m, d, cam, scene.camera_ids[0])
+            cloud, n_valid = camera_lib.point_cloud(points, geom_id, self.num_points, self.workspace)
+        else:
+            rgb = jnp.zeros((cam.height, cam.width, 3), jnp.float32)
+            depth = jnp.zeros((cam.height, cam.width), jnp.float32)
+            cloud, n_valid = jnp.zeros((self.num_points, 3), jnp.float32), jnp.zeros((), jnp.int32)
+        if render and len(scene.cameras) > 1:
             wrist_rgb, _, _, _ = camera_lib.render(m, d, scene.cameras[1], scene.camera_ids[1])
         else:
             wrist_rgb = jnp.zeros_like(rgb)
