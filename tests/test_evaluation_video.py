@@ -28,3 +28,14 @@ def test_tactile_panel_traces_and_gif_round_trip(tmp_path):
 def test_tactile_video_rejects_mismatched_lengths():
     with pytest.raises(ValueError, match="tactile"):
         tactile_video_frames(np.zeros((3, 8, 8, 3), np.uint8), np.zeros((4, 1, 12)))
+
+
+def test_a_diverged_episode_with_nan_tactile_still_renders():
+    from mla_jax.evaluation.video import tactile_video_frames
+
+    tactile = np.full((6, 1, 12), 2.0, np.float32)
+    tactile[3:] = np.nan  # the simulation diverged after step 3
+    out = tactile_video_frames(np.zeros((6, 16, 16, 3), np.uint8), tactile)
+    assert out.shape == (6, 16, 32, 3)
+    # the finite part is drawn at full scale (2 N is the panel's top), not blanked by the NaNs
+    assert (out[2, :, 16:] != 255).any()

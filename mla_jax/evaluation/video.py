@@ -27,7 +27,8 @@ def _panel(tactile: np.ndarray, t: int, height: int, width: int, scale: float) -
         bottom = top + rows_per_arm - 1
         panel[bottom, :] = 200
         for index, colour in _TRACES:
-            values = np.clip(tactile[: t + 1, arm, index] / scale, 0.0, 1.0)
+            # a diverged simulation reads NaN: drawn at zero rather than crashing the report
+            values = np.clip(np.nan_to_num(tactile[: t + 1, arm, index] / scale), 0.0, 1.0)
             ys = (bottom - values * (rows_per_arm - 2)).astype(int)
             panel[ys, xs[: t + 1]] = colour
         panel[top:bottom, xs[t]] = 120
@@ -47,7 +48,8 @@ def tactile_video_frames(frames: np.ndarray, tactile: np.ndarray, force_scale: f
         raise ValueError(f"tactile must be f32[T={frames.shape[0]}, A, 12], got shape {tactile.shape}")
     if frames.dtype != np.uint8:
         frames = (np.clip(frames, 0.0, 1.0) * 255).astype(np.uint8)
-    scale = force_scale or max(float(np.abs(tactile[..., [0, 1, 6, 7]]).max()), 1e-6)
+    finite = np.nan_to_num(np.abs(tactile[..., [0, 1, 6, 7]]), nan=0.0, posinf=0.0)
+    scale = force_scale or max(float(finite.max()), 1e-6)
     _, height, width, _ = frames.shape
     return np.stack(
         [np.concatenate([f, _panel(tactile, t, height, width, scale)], axis=1) for t, f in enumerate(frames)]
