@@ -1,8 +1,9 @@
-"""A small stand-in for MLAPolicy with the same call signature and output fields.
+"""A small stand-in for MLAPolicy with the same call signatures and output fields.
 
 Used by the training tests while (or where) the real policy is unavailable: it has every input
 path the objective relies on (block features per modality, point-token centres, last hidden
-states with a mask, eps at the action slots) at a fraction of the compile time.
+states with a mask, eps at the action slots) at a fraction of the compile time. Its ``forward_shared`` (the objective's default training entry)
+simply tiles the batch r times through ``__call__``.
 """
 import flax.linen as nn
 import flax.struct
@@ -57,3 +58,13 @@ class StandinPolicy(nn.Module):
             image_features=h1[:, tp:tp + ti], point_features=h1[:, :tp],
             tactile_features=h1[:, tp + ti:tp + ti + a], point_centers=centers,
             last_hidden=h2, token_mask=mask)
+
+    def forward_shared(self, obs, noisy_actions, timesteps):
+        """noisy_actions: [B, r, H, D], timesteps: [B, r] -> eps [B, r, H, D], the rest copy 0's."""
+        b, r = timesteps.shape
+        copy_major = lambda x: jnp.swapaxes(x, 0, 1).reshape((r * b,) + x.shape[2:])
+        tiled = jax.tree.map(lambda x: jnp.concatenate([x] * r, axis=0), obs)
+        out = self(tiled, copy_major(noisy_actions), copy_major(timesteps))
+        eps = jnp.swapaxes(out.eps.reshape((r, b) + out.eps.shape[1:]), 0, 1)
+        return out.replace(eps=eps, **{k: getattr(out, k)[:b] for k in (
+            "image_features", "point_features", "tactile_features", "point_centers", "last_hidden", "token_mask")})

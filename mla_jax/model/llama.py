@@ -23,6 +23,13 @@ KV cache: ``cache = init_cache(cfg, B, max_len)``; ``model.apply(..., cache=cach
 writes the new keys/values at ``[i, i + T)`` and attends over every slot ``< i + T`` (causally
 among the new tokens) whose recorded key mask is True. The returned cache holds the write; a
 caller that re-runs a suffix on a fixed prefix simply keeps passing the prefix cache.
+
+Read-only context: ``model.apply(..., context=cache, segment_ids=seg)`` runs T new tokens that
+attend to every slot of ``cache`` whose mask is True and, causally, to the new tokens of the same
+segment (``seg``: i32[B, T]; None = one segment). Nothing is written and no cache comes back, so
+the context needs no spare slots and the new tokens' keys are never copied into it. Training
+uses it to run r packed noisy suffixes of one sample (one segment each) on a single prefix pass;
+gradients flow into the context's k/v.
 """
 from __future__ import annotations
 
@@ -133,11 +140,15 @@ class Attention(nn.Module):
     config: LlamaConfig
 
     @nn.compact
-    def __call__(self, x, cos, sin, attention_mask, cache_kv=None, cache_mask=None, cache_index=None):
+    def __call__(self, x, cos, sin, attention_mask, cache_kv=None, cache_mask=None, cache_index=None,
+                 segment_ids=None):
         """x: [B, T, d]; cos/sin: f32[B, T, hd]; attention_mask: bool[B, T].
 
         cache_kv: optional (k, v) of [B, M, kv_heads, hd] and cache_mask bool[B, M]; then returns
         (out, (k', v')) with the new keys/values written at [cache_index, cache_index + T).
+        With cache_kv but ``cache_index=None`` the cache is a read-only context: the new tokens
+        attend to its unmasked slots and to themselves (keys [M + T]); returns (out, None).
+        segment_ids: optional i32[B, T]; new tokens attend only to new tokens of their own segment.
         """
         cfg = self.config
         b, t, _ = x.shape
@@ -150,9 +161,17 @@ class Attention(nn.Module):
         v = nn.with_logical_constraint(v, ACT_KV_HEADS)
 
         query_idx = jnp.arange(t)
+        context_mask = None
         if cache_kv is None:
             keys, values, key_mask = k, v, attention_mask
             key_idx = jnp.arange(t)
+            new_cache = None
+        elif cache_index is None:  # read-only context: keys = [context slots, new tokens]
+            ck, cv = cache_kv
+            keys = jnp.concatenate([ck.astype(q.dtype), k], axis=1)
+            values = jnp.concatenate([cv.astype(q.dtype), v], axis=1)
+            key_mask, key_idx = attention_mask, jnp.arange(t)
+            context_mask = cache_mask
             new_cache = None
         else:
             ck, cv = cache_kv
@@ -166,7 +185,13 @@ class Attention(nn.Module):
 
         # mask: bool[B, 1, 1, T, S]; causal by sequence slot, so left padding keeps positions free.
         causal = key_idx[None, :] <= query_idx[:, None]
-        mask = (causal[None] & key_mask[:, None, :])[:, None, None]
+        mask = causal[None] & key_mask[:, None, :]
+        if segment_ids is not None:
+            mask = mask & (segment_ids[:, :, None] == segment_ids[:, None, :])
+        if context_mask is not None:
+            mask = jnp.concatenate([jnp.broadcast_to(context_mask[:, None, :], (b, t, context_mask.shape[1])),
+                                    mask], axis=-1)
+        mask = mask[:, None, None]
 
         # q head j*g + i uses kv head j (HF repeat_kv): group query heads as [kv_heads, g].
         # Batch dims lead explicitly: the whole forward ran 1.4-1.8x faster on XLA:CPU than with
@@ -203,15 +228,29 @@ class DecoderBlock(nn.Module):
     config: LlamaConfig
 
     @nn.compact
-    def __call__(self, x, cos, sin, attention_mask, cache_kv=None, cache_mask=None, cache_index=None):
+    def __call__(self, x, cos, sin, attention_mask, cache_kv=None, cache_mask=None, cache_index=None,
+                 segment_ids=None):
         cfg = self.config
         pdt = jnp.dtype(cfg.param_dtype)
         attn_out, new_kv = Attention(cfg, name="self_attn")(
             RMSNorm(cfg.rms_eps, pdt, name="input_layernorm")(x), cos, sin, attention_mask,
-            cache_kv, cache_mask, cache_index)
+            cache_kv, cache_mask, cache_index, segment_ids)
         x = nn.with_logical_constraint(x + attn_out, ACT_EMBED)
         x = x + MLP(cfg, name="mlp")(RMSNorm(cfg.rms_eps, pdt, name="post_attention_layernorm")(x))
         return nn.with_logical_constraint(x, ACT_EMBED), new_kv
+
+
+def _check_context(cfg: LlamaConfig, bt, context, segment_ids):
+    if context is not None:
+        m = context.max_len
+        want = (cfg.num_layers, bt[0], m, cfg.num_kv_heads, cfg.head_dim)
+        if context.k.shape != want or context.v.shape != want or context.mask.shape != (bt[0], m):
+            raise ValueError(f"Llama: context k/v must be [L, B, M, kv_heads, hd] = {want} with mask [B, M], got "
+                             f"k {context.k.shape}, v {context.v.shape}, mask {context.mask.shape}")
+    if segment_ids is not None:
+        if tuple(segment_ids.shape) != tuple(bt) or not jnp.issubdtype(segment_ids.dtype, jnp.integer):
+            raise ValueError(f"Llama: segment_ids must be integer [B, T] = {bt}, got "
+                             f"{segment_ids.dtype}{list(segment_ids.shape)}")
 
 
 def _check_inputs(cfg: LlamaConfig, embeddings, positions, attention_mask, cache, cache_index):
@@ -272,15 +311,24 @@ class Llama(nn.Module):
 
     def __call__(self, embeddings: jax.Array, positions: jax.Array, attention_mask: jax.Array,
                  cache: Optional[KVCache] = None,
-                 cache_index: Union[int, jax.Array, None] = None) -> LlamaOutput:
+                 cache_index: Union[int, jax.Array, None] = None, *,
+                 context: Optional[KVCache] = None,
+                 segment_ids: Optional[jax.Array] = None) -> LlamaOutput:
         """embeddings: [B, T, d]; positions: i32[B, T] (RoPE positions); attention_mask: bool[B, T].
 
         With ``cache``, the tokens occupy cache slots [cache_index, cache_index + T) (default 0).
         A Python-int index is range-checked; a traced one cannot be, and XLA clamps an
         out-of-range write, so keep cache_index + T <= cache.max_len.
+
+        With ``context`` (a KVCache of any length M, read only; exclusive with ``cache``) the tokens
+        attend to its unmasked slots and causally to each other; ``segment_ids`` (i32[B, T])
+        further restricts the new tokens to their own segment. The output has no cache.
         """
         cfg = self.config
+        if context is not None and cache is not None:
+            raise ValueError("Llama: pass either cache (written) or context (read only), not both")
         _check_inputs(cfg, embeddings, positions, attention_mask, cache, cache_index)
+        _check_context(cfg, embeddings.shape[:2], context, segment_ids)
         if self.is_initializing():
             # init through __call__ must also create the embedding table.
             self.embed_tokens(jnp.zeros((1, 1), jnp.int32))
@@ -293,31 +341,35 @@ class Llama(nn.Module):
         if cache is not None:
             cache_index = 0 if cache_index is None else cache_index
             cache_mask = jax.lax.dynamic_update_slice(cache.mask, attention_mask, (0, cache_index))
+        elif context is not None:
+            # The blocks read a read-only context as a cache with no index (see Attention).
+            cache, cache_mask, cache_index = context, context.mask, None
         if cfg.scan_layers:
-            x, block_hidden, new_cache = self._run_scans(x, cos, sin, attention_mask, cache, cache_mask, cache_index)
+            x, block_hidden, new_cache = self._run_scans(x, cos, sin, attention_mask, cache, cache_mask, cache_index,
+                                                         segment_ids)
             return LlamaOutput(last_hidden=self.norm(x), block_hidden=block_hidden, cache=new_cache)
         new_k, new_v = [], []
         block_hidden = None
         for i, layer in enumerate(self.layers):
             layer_kv = None if cache is None else (cache.k[i], cache.v[i])
-            x, kv = layer(x, cos, sin, attention_mask, layer_kv, cache_mask, cache_index)
+            x, kv = layer(x, cos, sin, attention_mask, layer_kv, cache_mask, cache_index, segment_ids)
             if kv is not None:
                 new_k.append(kv[0])
                 new_v.append(kv[1])
             if i + 1 == cfg.feature_block:
                 block_hidden = x
         new_cache = None
-        if cache is not None:
+        if new_k:
             new_cache = KVCache(k=jnp.stack(new_k), v=jnp.stack(new_v), mask=cache_mask)
         return LlamaOutput(last_hidden=self.norm(x), block_hidden=block_hidden, cache=new_cache)
 
-    def _run_scans(self, x, cos, sin, attention_mask, cache, cache_mask, cache_index):
+    def _run_scans(self, x, cos, sin, attention_mask, cache, cache_mask, cache_index, segment_ids=None):
         new_k, new_v = [], []
         block_hidden = None
         start = 0
         for (_, n), scan in zip(scan_groups(self.config), self.layer_scans):
             layer_kv = None if cache is None else (cache.k[start:start + n], cache.v[start:start + n])
-            x, kv = scan(x, cos, sin, attention_mask, layer_kv, cache_mask, cache_index)
+            x, kv = scan(x, cos, sin, attention_mask, layer_kv, cache_mask, cache_index, segment_ids)
             if kv is not None:
                 new_k.append(kv[0])
                 new_v.append(kv[1])
@@ -325,7 +377,7 @@ class Llama(nn.Module):
             if block_hidden is None:
                 block_hidden = x
         new_cache = None
-        if cache is not None:
+        if new_k:
             new_cache = KVCache(k=jnp.concatenate(new_k), v=jnp.concatenate(new_v), mask=cache_mask)
         return x, block_hidden, new_cache
 
@@ -340,9 +392,9 @@ def scan_groups(config: LlamaConfig):
 
 def _scanned_blocks(cfg: LlamaConfig, length: int, name: str):
     block = nn.remat(DecoderBlock) if cfg.remat else DecoderBlock
-    # Carry x; scan the per-layer cache slices (axis 0); broadcast RoPE, masks and the index.
+    # Carry x; scan the per-layer cache slices (axis 0); broadcast RoPE, masks, the index and segments.
     return nn.scan(block, variable_axes={"params": 0}, split_rngs={"params": True},
-                   in_axes=(nn.broadcast, nn.broadcast, nn.broadcast, 0, nn.broadcast, nn.broadcast),
+                   in_axes=(nn.broadcast, nn.broadcast, nn.broadcast, 0, nn.broadcast, nn.broadcast, nn.broadcast),
                    length=length, metadata_params={nn.PARTITION_NAME: "layers"})(cfg, name=name)
 
 

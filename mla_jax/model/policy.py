@@ -177,6 +177,19 @@ def _validate_suffix(config: MLAConfig, noisy_actions, timesteps, batch: int) ->
         raise ValueError(f"timesteps: expected an integer dtype, found {jnp.result_type(timesteps)}")
 
 
+def _validate_shared_suffix(config: MLAConfig, noisy_actions, timesteps, batch: int) -> None:
+    shape = tuple(np.shape(noisy_actions))
+    want = (config.action_horizon, config.action_dim)
+    if len(shape) != 4 or shape[0] != batch or shape[2:] != want or shape[1] < 1:
+        raise ValueError(f"noisy_actions: expected shape (B={batch}, r, {want[0]}, {want[1]}), found {shape}")
+    if not jnp.issubdtype(jnp.result_type(noisy_actions), jnp.floating):
+        raise ValueError(f"noisy_actions: expected a floating dtype, found {jnp.result_type(noisy_actions)}")
+    if tuple(np.shape(timesteps)) != shape[:2]:
+        raise ValueError(f"timesteps: expected shape {shape[:2]}, found {tuple(np.shape(timesteps))}")
+    if not jnp.issubdtype(jnp.result_type(timesteps), jnp.integer):
+        raise ValueError(f"timesteps: expected an integer dtype, found {jnp.result_type(timesteps)}")
+
+
 # ----------------------------------------------------------------------------------- embedders
 
 class ActionEmbedder(nn.Module):
@@ -347,6 +360,58 @@ class MLAPolicy(nn.Module):
             point_centers=centers,
             last_hidden=out.last_hidden,
             token_mask=mask,
+        )
+
+    def forward_shared(self, observation: Observation, noisy_actions: jax.Array,
+                       timesteps: jax.Array) -> PolicyOutput:
+        """Training with r noisy suffixes per sample on ONE prefix pass.
+
+        noisy_actions: f32[B, r, H, D]; timesteps: i32[B, r] (copy k of sample b at ``[b, k]``).
+        Equal (up to float rounding) to ``__call__`` on the observation tiled r times, but the
+        prefix (tokenizers and backbone, ~all of the sequence) runs once for B samples:
+
+        1. the prefix goes through the backbone into a KV cache of exactly ``prefix_len`` slots;
+        2. the r suffixes ``[t][x x H]`` of a sample are packed into one row of ``r * (1 + H)``
+           tokens that reads that cache as a read-only context (``Llama(context=...)``), each
+           suffix attending to the real prefix tokens and causally to its own tokens only
+           (``segment_ids`` = copy index); every copy's RoPE positions start at the number of
+           real prefix tokens, as in the full sequence. No k/v is copied r times; gradients reach
+           the prefix through the cache's k/v.
+
+        Returns a :class:`PolicyOutput` with ``eps`` f32[B, r, H, D]; the block features and
+        ``point_centers`` are the prefix pass's (B rows); ``last_hidden`` / ``token_mask`` are
+        copy 0's full sequence (prefix pass + copy 0's suffix), [B, seq_len, ...] as ``__call__``.
+        """
+        cfg = self.config
+        validate_observation(observation, cfg)
+        b = observation.image.shape[0]
+        _validate_shared_suffix(cfg, noisy_actions, timesteps, b)
+        r, h, n, d = noisy_actions.shape[1], cfg.action_horizon, 1 + cfg.action_horizon, cfg.d_model
+        prefix, prefix_mask, centers = self._embed_prefix(observation)
+        cache = init_cache(cfg.llama, b, cfg.prefix_len, jnp.dtype(cfg.llama.dtype))
+        pre = self.backbone(prefix, _positions(prefix_mask), prefix_mask, cache=cache, cache_index=0)
+
+        suffix = self._embed_suffix(noisy_actions.reshape(b * r, h, cfg.action_dim), timesteps.reshape(b * r))
+        suffix = suffix.reshape(b, r * n, d)  # copy-major within a row: copy k at [k * n, (k + 1) * n)
+        start = jnp.sum(prefix_mask.astype(jnp.int32), axis=1)
+        positions = start[:, None] + jnp.tile(jnp.arange(n, dtype=jnp.int32), r)[None]
+        segments = jnp.broadcast_to(jnp.repeat(jnp.arange(r, dtype=jnp.int32), n)[None], (b, r * n))
+        out = self.backbone(suffix, positions, jnp.ones((b, r * n), bool), context=pre.cache, segment_ids=segments)
+        hidden = out.last_hidden.reshape(b, r, n, d)
+        layout = token_layout(cfg)
+
+        def block(name):
+            start_, stop = layout[name]
+            return pre.block_hidden[:, start_:stop]
+
+        return PolicyOutput(
+            eps=self.final_layer(hidden[:, :, 1:]),
+            image_features=block("image"),
+            point_features=block("point_cloud"),
+            tactile_features=block("tactile"),
+            point_centers=centers,
+            last_hidden=jnp.concatenate([pre.last_hidden, hidden[:, 0]], axis=1),
+            token_mask=jnp.concatenate([prefix_mask, jnp.ones((b, n), bool)], axis=1),
         )
 
     def encode_prefix(self, observation: Observation) -> tuple[KVCache, int]:

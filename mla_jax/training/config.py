@@ -54,6 +54,9 @@ def default_config(stage: str) -> ml_collections.ConfigDict:
 
     c.loss = ml_collections.ConfigDict()
     c.loss.diffusion_repeats = 4
+    # True: encode the prefix once and run the r noisy suffixes on its KV cache (policy.forward_shared);
+    # False: tile the observation r times through the full sequence (same losses, ~r x the prefix work)
+    c.loss.shared_prefix = True
     c.loss.diffusion_weight = 1.0
     c.loss.contrastive_weight = 1.0 if stage in ("sft", "post") else 0.0
     c.loss.temperature = 0.07
@@ -130,6 +133,8 @@ def validate(config: ml_collections.ConfigDict) -> None:
         raise ValueError(f"config.inputs has unknown modalities {unknown}")
     if config.loss.diffusion_repeats < 1:
         raise ValueError(f"config.loss.diffusion_repeats must be >= 1, got {config.loss.diffusion_repeats}")
+    if not isinstance(config.loss.get("shared_prefix", True), bool):
+        raise ValueError(f"config.loss.shared_prefix must be True or False, got {config.loss.shared_prefix!r}")
     if config.optimizer.schedule not in ("constant", "cosine", "warmup_cosine"):
         raise ValueError(f"config.optimizer.schedule={config.optimizer.schedule!r}")
     if config.steps < 1 or config.batch_size < 1:

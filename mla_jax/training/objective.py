@@ -4,9 +4,19 @@
 the contrastive heads and the future decoders); their parameters live side by side in one dict
 ``{'policy': ..., 'heads': ..., 'decoders': ...}``.
 
+The diffusion loss sees each sample r = ``config.loss.diffusion_repeats`` times with independent
+``(t, eps)``. The prefix ``[BOS][pc][img][tac][text][state]`` (almost all of the sequence) does not
+depend on the noise tokens (causal attention, the suffix ``[t][x x H]`` comes last), so by default
+(``config.loss.shared_prefix``) the policy's ``forward_shared`` encodes it once for the B samples
+and runs the r suffixes on that prefix's KV cache: the same losses and gradients as the tiled form
+for roughly 1/r of the prefix work. ``shared_prefix=False`` keeps the old form, the whole
+observation tiled r times through the full sequence (``diffusion_lib.tile_batch``). Both forms
+draw the same noise and timesteps from the same rng (``noise_actions``' copy-major rows).
+
 Contrastive and future losses read the untiled batch (copy 0 of the diffusion repeats): block-k
-features of the observation tokens do not depend on the noise tokens (causal attention, noise
-tokens come last), so the other copies would only add exact duplicates.
+features of the observation tokens do not depend on the noise tokens, so the other copies would
+only add exact duplicates. The shared form's block features come from its single prefix pass and
+its ``last_hidden`` is copy 0's full sequence, so both forms feed the heads and decoders the same.
 """
 from __future__ import annotations
 
@@ -87,17 +97,35 @@ def _apply(module, params, *args):
 
 
 def compute_losses(modules: TrainModules, params: dict, batch: Batch, rng: jax.Array):
-    """Total loss and a dict of its named parts (f32 scalars) for one batch."""
+    """Total loss and a dict of its named parts (f32 scalars) for one batch.
+
+    ``config.loss.shared_prefix`` (default True) picks the shared-prefix pass (the policy's
+    ``forward_shared``) over tiling the batch r times; see the module docstring.
+    """
     cfg = modules.config
     model = modules.model
     obs = stage_observation(batch.observation, cfg.inputs)
     b = obs.batch_size
     r = int(cfg.loss.diffusion_repeats)
-    noised = diffusion_lib.noise_actions(rng, modules.schedule, batch.actions, r)
-    out = _apply(modules.policy, params["policy"], diffusion_lib.tile_batch(obs, r),
-                 noised.noisy_actions, noised.timesteps)
+    noised = diffusion_lib.noise_actions(rng, modules.schedule, batch.actions, r)  # [r * B], copy-major
+    if cfg.loss.get("shared_prefix", True):
+        if not hasattr(modules.policy, "forward_shared"):
+            raise ValueError(f"config.loss.shared_prefix=True needs a policy with forward_shared; "
+                             f"{type(modules.policy).__name__} has none (set it to False)")
+
+        def per_sample(x):  # [r * B, ...] (row k * B + b) -> [B, r, ...]
+            return jnp.swapaxes(x.reshape((r, b) + x.shape[1:]), 0, 1)
+
+        out = modules.policy.apply({"params": params["policy"]}, obs, per_sample(noised.noisy_actions),
+                                   per_sample(noised.timesteps), method="forward_shared")
+        eps = jnp.swapaxes(out.eps, 0, 1).reshape(noised.noise.shape)  # back to copy-major rows
+    else:
+        out = _apply(modules.policy, params["policy"], diffusion_lib.tile_batch(obs, r),
+                     noised.noisy_actions, noised.timesteps)
+        eps = out.eps
+    # Below, out's observation fields have B rows (shared) or r * B copy-major rows (tiled): [:b] is copy 0.
     l_diff = diffusion_lib.diffusion_loss(
-        out.eps, noised.noise, diffusion_lib.tile_batch(batch.action_mask, r))
+        eps, noised.noise, diffusion_lib.tile_batch(batch.action_mask, r))
     metrics = {"diffusion": l_diff}
     total = cfg.loss.diffusion_weight * l_diff
 
