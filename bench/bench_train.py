@@ -1,6 +1,7 @@
 """Train-step speed of a preset and its model FLOP/s relative to a matmul roofline (MFU).
 
     python bench/bench_train.py [--preset small] [--stage sft] [--batch 8] [--rounds 5]
+    python bench/bench_train.py --compare-prefix [--preset small] [--stage sft] [--batch 8] [--repeats 4]
 
 Everything is measured in one run on the same machine: the roofline is the FLOP/s of a square
 float32 matmul (``--matmul-size``) timed between the train-step rounds, so the ratio holds up
@@ -8,6 +9,12 @@ on a noisy machine. Each number is the median over ``--rounds`` rounds. FLOPs pe
 from XLA's cost analysis of the compiled step. The profile part times the pieces of a step
 (forward loss, forward + backward, optimizer update, the point tokenizer alone) to say what
 limits it.
+
+``--compare-prefix`` instead times the train step of the same batch and parameters twice, with
+the shared prefix pass (``config.loss.shared_prefix=True``, the default: the prefix once, the r
+noisy suffixes on its KV cache) and with the tiled form (the observation tiled r times through
+the full sequence), alternating the two within each round, and prints both medians and their
+ratio, with XLA's FLOP count of each compiled step.
 """
 import argparse
 import functools
@@ -43,6 +50,40 @@ def flops_of(jitted, *args):
     return float(cost.get("flops", float("nan")))
 
 
+def compare_prefix(args, c):
+    """Step time of the shared-prefix and the tiled objective on one batch, and their ratio."""
+    built = setup(c)
+    model, tx = built["model"], built["tx"]
+    batch = jax.tree.map(jnp.asarray, synthetic_batch(model, args.batch, 0, 0, future=args.stage == "post"))
+    state = jax.jit(lambda p_: create_state(p_, tx, 0))(built["params"])
+    steps, flops, compile_s = {}, {}, {}
+    for name, shared in (("shared", True), ("tiled", False)):
+        cc = c.copy_and_resolve_references()
+        cc.loss.shared_prefix = shared
+        modules = objective.build_modules(cc, model)
+        jitted = jax.jit(functools.partial(train_step, modules, tx))
+        t = time.perf_counter()
+        compiled = jitted.lower(state, batch).compile()
+        compile_s[name] = time.perf_counter() - t
+        cost = compiled.cost_analysis()
+        cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+        flops[name] = float(cost.get("flops", float("nan")))
+        steps[name] = compiled
+    rows = {name: [] for name in steps}
+    for _ in range(args.rounds):
+        for name, fn in steps.items():
+            rows[name].append(timed(lambda s: fn(s, batch)[1]["loss"], state, iters=args.iters))
+    med = {k: statistics.median(v) for k, v in rows.items()}
+    print(f"preset={args.preset} stage={args.stage} batch {args.batch} x {args.repeats} repeats x "
+          f"{model.seq_len} tokens (prefix {model.prefix_len}); {jax.device_count()} device(s) "
+          f"{jax.devices()[0].platform}; medians of {args.rounds} rounds x {args.iters} steps")
+    for name in steps:
+        print(f"{name:7s} train step {med[name] * 1e3:9.1f} ms  (rounds: "
+              f"{', '.join(f'{x * 1e3:.0f}' for x in rows[name])})  {flops[name] / 1e9:8.2f} GFLOP  "
+              f"compile {compile_s[name]:.0f} s")
+    print(f"tiled / shared: step time {med['tiled'] / med['shared']:.2f}x, FLOPs {flops['tiled'] / flops['shared']:.2f}x")
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--preset", default="small")
@@ -52,6 +93,8 @@ def main():
     p.add_argument("--rounds", type=int, default=5)
     p.add_argument("--iters", type=int, default=3)
     p.add_argument("--matmul-size", type=int, default=1024)
+    p.add_argument("--compare-prefix", action="store_true",
+                   help="time the shared-prefix step against the tiled one (config.loss.shared_prefix)")
     args = p.parse_args()
 
     c = default_config(args.stage)
@@ -59,6 +102,8 @@ def main():
     c.batch_size = args.batch
     c.loss.diffusion_repeats = args.repeats
     c.mesh.data = 1
+    if args.compare_prefix:
+        return compare_prefix(args, c)
     built = setup(c)
     model, modules, tx = built["model"], built["modules"], built["tx"]
     batch = jax.tree.map(jnp.asarray, synthetic_batch(model, args.batch, 0, 0, future=args.stage == "post"))
