@@ -20,6 +20,8 @@ import numpy as np
 import pytest
 
 from mla_jax.model.config import mla_config
+from mla_jax.model.llama import Llama, init_cache, init_params
+from mla_jax.model.presets import preset
 from mla_jax.model.policy import MLAPolicy, init_policy, random_observation
 from mla_jax.training import objective
 from mla_jax.training.config import default_config, model_config, validate
@@ -170,6 +172,46 @@ def test_forward_shared_outputs_match_tiled_call():
     assert shapes(via_shared) == shapes(params)
     with pytest.raises(ValueError, match="timesteps: expected shape"):
         model.apply(params, obs, x, t[:, :1], method=MLAPolicy.forward_shared)
+
+
+@pytest.mark.parametrize("scan_layers", [False, True])
+def test_llama_context_with_segments_equals_separate_full_forwards(scan_layers):
+    """Two packed 3-token segments on a read-only prefix context = each one after the prefix."""
+    cfg = preset("tiny", scan_layers=scan_layers)
+    variables = nn.meta.unbox(jax.jit(lambda k: init_params(cfg, k))(jax.random.key(0)))
+    p, s, b = 6, 3, 2
+    rng = np.random.default_rng(0)
+    prefix = jnp.asarray(rng.normal(size=(b, p, cfg.d_model)), jnp.float32)
+    segs = jnp.asarray(rng.normal(size=(b, 2, s, cfg.d_model)), jnp.float32)
+    mask = jnp.ones((b, p), bool).at[1, 2].set(False)  # a padded prefix slot
+    model = Llama(cfg)
+    start = mask.sum(1)
+
+    @jax.jit
+    def packed(v):
+        pos = jnp.cumsum(mask, 1) - mask
+        ctx = model.apply(v, prefix, pos, mask, cache=init_cache(cfg, b, p), cache_index=0).cache
+        q = start[:, None] + jnp.tile(jnp.arange(s), 2)[None]
+        seg = jnp.broadcast_to(jnp.repeat(jnp.arange(2), s)[None], (b, 2 * s))
+        out = model.apply(v, segs.reshape(b, 2 * s, -1), q, jnp.ones((b, 2 * s), bool), context=ctx, segment_ids=seg)
+        assert out.cache is None
+        return out.last_hidden.reshape(b, 2, s, -1)
+
+    @jax.jit
+    def separate(v, k):
+        full_mask = jnp.concatenate([mask, jnp.ones((b, s), bool)], 1)
+        pos = jnp.cumsum(full_mask, 1) - full_mask
+        return model.apply(v, jnp.concatenate([prefix, segs[:, k]], 1), pos, full_mask).last_hidden[:, p:]
+
+    got = packed(variables)
+    for k in range(2):
+        np.testing.assert_allclose(got[:, k], separate(variables, k), atol=1e-5)
+    ctx = init_cache(cfg, b, p)
+    with pytest.raises(ValueError, match="either cache"):
+        model.apply(variables, prefix, jnp.zeros((b, p), jnp.int32), mask, cache=ctx, context=ctx)
+    with pytest.raises(ValueError, match="segment_ids must be integer"):
+        model.apply(variables, prefix, jnp.zeros((b, p), jnp.int32), mask, context=ctx,
+                    segment_ids=jnp.zeros((b, p + 1), jnp.int32))
 
 
 def test_shared_prefix_config_switch_is_validated():

@@ -2,8 +2,9 @@
 
 The backbone reads the noisy action chunk ``x_t = sqrt(abar_t) a_0 + sqrt(1 - abar_t) eps`` and
 predicts ``eps``. Each sample is seen ``r`` times per step with independent ``(t, eps)`` (the
-official code's ``repeated_diffusion_steps = 4``): the whole batch is tiled, so the expensive
-backbone pass is shared by one large matmul-friendly batch instead of r small ones.
+official code's ``repeated_diffusion_steps = 4``). The noise comes as ``r * B`` copy-major rows;
+the objective either runs the r noisy suffixes on one shared prefix pass (the default, see
+``mla_jax.training.objective``) or tiles the whole batch r times (:func:`tile_batch`).
 """
 from __future__ import annotations
 

@@ -17,6 +17,14 @@ Sequence (static layout, see :func:`token_layout`)::
 * The noise prediction is read at the x positions themselves (the official code's readout):
   ``eps = final_layer(last_hidden[x slots])``.
 
+Training sees each sample with r noisy suffixes (the diffusion repeats). The prefix, nearly all
+of the sequence, cannot see the suffix (causal attention, the suffix comes last), so
+:meth:`MLAPolicy.forward_shared` encodes it once into a KV cache and runs the r suffixes of a
+sample packed in one row on that cache, read only (each attends to the real prefix tokens and to
+its own tokens, with the same RoPE positions as in the full sequence): the same outputs and
+gradients as ``__call__`` on the observation tiled r times, for ~1/r of the prefix work.
+``__call__`` runs one full sequence per row (the reference, and the tiled training form).
+
 Sampling encodes the prefix once into the KV cache and then re-runs only the ``1 + H`` suffix
 tokens per DDIM step (:func:`sample_actions`); :func:`sample_actions_uncached` recomputes the
 whole sequence each step and serves as the reference.
@@ -335,7 +343,10 @@ class MLAPolicy(nn.Module):
     # -- entry points ------------------------------------------------------------------------
 
     def __call__(self, observation: Observation, noisy_actions: jax.Array, timesteps: jax.Array) -> PolicyOutput:
-        """The full sequence in one pass (training). noisy_actions: f32[B, H, D]; timesteps: i32[B]."""
+        """The full sequence in one pass. noisy_actions: f32[B, H, D]; timesteps: i32[B].
+
+        Training uses :meth:`forward_shared` by default (``config.loss.shared_prefix``); this is the
+        tiled form's pass and the reference it is tested against."""
         cfg = self.config
         validate_observation(observation, cfg)
         b = observation.image.shape[0]
