@@ -13,8 +13,9 @@ limits it.
 ``--compare-prefix`` instead times the train step of the same batch and parameters twice, with
 the shared prefix pass (``config.loss.shared_prefix=True``, the default: the prefix once, the r
 noisy suffixes on its KV cache) and with the tiled form (the observation tiled r times through
-the full sequence), alternating the two within each round, and prints both medians and their
-ratio, with XLA's FLOP count of each compiled step.
+the full sequence), alternating the two within each round (and which goes first), and prints
+both medians, their ratio, the median of the per-round ratios, and XLA's FLOP count of each
+compiled step.
 """
 import argparse
 import functools
@@ -70,8 +71,10 @@ def compare_prefix(args, c):
         flops[name] = float(cost.get("flops", float("nan")))
         steps[name] = compiled
     rows = {name: [] for name in steps}
-    for _ in range(args.rounds):
-        for name, fn in steps.items():
+    for i in range(args.rounds):
+        # alternate which form goes first, so that a load change on a shared machine hits both alike
+        for name in (("shared", "tiled") if i % 2 == 0 else ("tiled", "shared")):
+            fn = steps[name]
             rows[name].append(timed(lambda s: fn(s, batch)[1]["loss"], state, iters=args.iters))
     med = {k: statistics.median(v) for k, v in rows.items()}
     print(f"preset={args.preset} stage={args.stage} batch {args.batch} x {args.repeats} repeats x "
@@ -81,7 +84,10 @@ def compare_prefix(args, c):
         print(f"{name:7s} train step {med[name] * 1e3:9.1f} ms  (rounds: "
               f"{', '.join(f'{x * 1e3:.0f}' for x in rows[name])})  {flops[name] / 1e9:8.2f} GFLOP  "
               f"compile {compile_s[name]:.0f} s")
-    print(f"tiled / shared: step time {med['tiled'] / med['shared']:.2f}x, FLOPs {flops['tiled'] / flops['shared']:.2f}x")
+    per_round = [t / s_ for s_, t in zip(rows["shared"], rows["tiled"])]
+    print(f"tiled / shared: step time {med['tiled'] / med['shared']:.2f}x (ratio of medians; median of the "
+          f"per-round ratios {statistics.median(per_round):.2f}x: {', '.join(f'{x:.2f}' for x in per_round)}), "
+          f"FLOPs {flops['tiled'] / flops['shared']:.2f}x")
 
 
 def main():
