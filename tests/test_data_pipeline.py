@@ -256,3 +256,12 @@ def test_bridge_sample_to_batch(tmp_path):
 def test_pretrain_mixture_config_finds_available_datasets():
     cfg = mixture_config(str(SHARED / "data"))
     assert [d.name for d in cfg.datasets] == ["bridge_dataset"] and cfg.datasets[0].weight == pytest.approx(20.93)
+
+
+def test_cached_samples_equal_the_uncached_ones_and_repeat(rig_dir, tmp_path):
+    plain = _batches(_config(rig_dir, tmp_path), "sft")
+    cached = _batches(_config(rig_dir, tmp_path, cache_samples=True), "sft", repeat=True, limit=2 * len(plain))
+    for a, b in zip(plain + plain, cached):  # the second epoch replays the cached first one
+        np.testing.assert_array_equal(np.asarray(a.observation.image), np.asarray(b.observation.image))
+        np.testing.assert_array_equal(np.asarray(a.observation.point_cloud), np.asarray(b.observation.point_cloud))
+        np.testing.assert_array_equal(np.asarray(a.actions), np.asarray(b.actions))

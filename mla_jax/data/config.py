@@ -109,6 +109,9 @@ class DataConfig:
     stats_cache_dir: where normalization statistics are cached; None uses ~/.cache/mla_jax/data_stats.
     privileged_state: append the recorded object poses (the rig's ``observation/object_pose``) to the
       robot state, for privileged policies that bypass perception.
+    cache_samples: keep every episode's processed samples in memory after the first pass (decoding,
+      point-cloud FPS and image resizing then run once, not once per epoch); for datasets that fit
+      in memory, such as the rig's demonstrations.
     """
 
     datasets: Tuple[DatasetConfig, ...]
@@ -122,6 +125,7 @@ class DataConfig:
     episode_shuffle_buffer: int = 64
     stats_cache_dir: Optional[str] = None
     privileged_state: bool = False
+    cache_samples: bool = False
 
     def __post_init__(self):
         if not self.datasets:

@@ -176,12 +176,22 @@ def make_dataset(
             action_horizon=action_horizon, action_source=source, anchors=anchors, rotation=config.rotation,
             keyframes=config.keyframes, point_cloud=config.point_cloud, foreground=config.foreground,
             state_dim=state_dim)
+        cache = config.cache_samples
         episodes = reader.episode_dataset(
             builder, reader.shard_split(split, process_index, process_count), keys=std.step_keys(spec),
-            seed=seed + 7919 * i, shuffle=shuffle, episode_shuffle_buffer=config.episode_shuffle_buffer,
-            repeat=repeat)
-        samples = _episodes_to_samples(episodes, ds_cfg.name, spec, statistics[ds_cfg.name], opts, errors,
-                                       config.privileged_state)
+            seed=seed + 7919 * i, shuffle=shuffle and not cache, episode_shuffle_buffer=config.episode_shuffle_buffer,
+            repeat=repeat and not cache)
+        per_episode = _episodes_to_samples(episodes, ds_cfg.name, spec, statistics[ds_cfg.name], opts, errors,
+                                           config.privileged_state)
+        if cache:
+            # one pass of processing, then every epoch reshuffles the cached episodes
+            per_episode = per_episode.cache()
+            if shuffle:
+                per_episode = per_episode.shuffle(config.episode_shuffle_buffer, seed=seed + 7919 * i,
+                                                  reshuffle_each_iteration=True)
+            if repeat:
+                per_episode = per_episode.repeat()
+        samples = per_episode.unbatch()
         per_dataset.append((samples, ds_cfg.weight))
 
     ds = mixtures.sample_from_datasets([d for d, _ in per_dataset], [w for _, w in per_dataset], seed)
@@ -229,7 +239,8 @@ def _episodes_to_samples(episodes, name, spec, stats, opts: SampleOptions, error
             v.set_shape(_sample_shape(k, opts))
         return out
 
-    return episodes.map(per_episode, num_parallel_calls=tf.data.AUTOTUNE, deterministic=True).unbatch()
+    # one element per episode (its samples stacked); the caller unbatches, after caching if asked
+    return episodes.map(per_episode, num_parallel_calls=tf.data.AUTOTUNE, deterministic=True)
 
 
 def _resize_images(images_u8, size):

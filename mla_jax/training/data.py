@@ -128,6 +128,20 @@ def text_tokenizer(config, model: MLAConfig):
     return tok
 
 
+CACHE_AUTO_BYTES = 2 << 30  # 'auto' caches datasets whose files total less than this
+
+
+def _cache_samples(config, dirs) -> bool:
+    """``config.data.cache_samples``: 'on', 'off', or 'auto' (on when the datasets' files are small)."""
+    mode = config.data.get("cache_samples", "auto")
+    if mode not in ("auto", "on", "off"):
+        raise ValueError(f"config.data.cache_samples={mode!r}; 'auto', 'on' or 'off'")
+    if mode != "auto":
+        return mode == "on"
+    size = sum(f.stat().st_size for d in dirs for f in pathlib.Path(d).expanduser().glob("*") if f.is_file())
+    return size < CACHE_AUTO_BYTES
+
+
 def data_config(config, model: MLAConfig, dirs):
     """The pipeline's :class:`mla_jax.data.DataConfig` for TFDS version dirs ``<root>/<name>/<version>``."""
     from mla_jax.data import DataConfig, DatasetConfig
@@ -142,7 +156,8 @@ def data_config(config, model: MLAConfig, dirs):
                                       anchors=config.data.anchors or None))
     return DataConfig(datasets=tuple(datasets), max_text_len=model.max_text_len,
                       shuffle_buffer=int(config.data.shuffle_buffer),
-                      privileged_state=bool(config.data.privileged_state))
+                      privileged_state=bool(config.data.privileged_state),
+                      cache_samples=_cache_samples(config, dirs))
 
 
 def make_source(config, model: MLAConfig, *, start: int = 0, batch_size: Optional[int] = None,
