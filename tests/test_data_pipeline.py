@@ -107,6 +107,38 @@ def test_statistics_are_cached_and_match_keyframe_deltas(rig_dir, tmp_path):
     assert dataset_statistics(cfg)["mla_rig_push"].cache_key == stats.cache_key
 
 
+def test_statistics_recomputed_when_dataset_regenerated_at_same_path(tmp_path):
+    """The cache is keyed on the dataset files too: new demos at the same path get new statistics."""
+    from mla_jax.data.normalization import dataset_fingerprint
+    from mla_jax.sim.rlds_writer import write_rlds_dataset
+
+    root = tmp_path / "data"
+    path = synthetic.write_rig_dataset(root, "regen", num_episodes=2, image_size=IMG, num_points=PTS,
+                                       num_frames=FRAMES)
+    cfg = _config(path, tmp_path, name="mla_rig_regen")
+    first = dataset_statistics(cfg)["mla_rig_regen"]
+    assert first.num_episodes == 2 and dataset_statistics(cfg)["mla_rig_regen"].cache_key == first.cache_key
+    # Regenerate at the same path with other episodes (faster, more of them): same path, version, transform.
+    eps = [synthetic.episode(FRAMES, image_size=IMG, num_points=PTS, seed=10 + i, instruction="regen")
+           for i in range(3)]
+    for ep in eps:
+        ep["observation"]["state"][:, 0] *= 3.0
+        ep["action"][:, 0] *= 3.0
+    assert write_rlds_dataset(eps, root, "mla_rig_regen", image_hw=(IMG, IMG), num_points=PTS, overwrite=True) == path
+    second = dataset_statistics(cfg)["mla_rig_regen"]
+    assert second.cache_key != first.cache_key and second.num_episodes == 3
+    assert not np.allclose(second.action.q99, first.action.q99)
+    assert len(list((tmp_path / "stats").glob("mla_rig_regen_*.json"))) == 2
+    # The fingerprint sees a shard rewritten in place with the same size (only its mtime moves).
+    fp = dataset_fingerprint(path)
+    shard = sorted(path.glob("*.tfrecord*"))[0]
+    st = shard.stat()
+    import os
+    os.utime(shard, ns=(st.st_atime_ns, st.st_mtime_ns + 1_000_000_000))
+    assert dataset_fingerprint(path) != fp
+    assert dataset_fingerprint(tmp_path / "missing") == ""
+
+
 def test_same_seed_same_batches(rig_dir, tmp_path):
     cfg = _config(rig_dir, tmp_path, shuffle_buffer=16, episode_shuffle_buffer=4)
     kw = dict(shuffle=True, repeat=True, limit=4, stage="sft")

@@ -6,7 +6,10 @@ on [-1, 1] (inputs are clipped first, as the policy's samples can overshoot).
 
 Statistics are computed once per dataset over the transformed actions/states the model sees
 and cached as ``<cache_dir>/<dataset>_<key>.json``, where the key hashes the dataset path,
-its TFDS version and the transform config; ``save_stats``/``load_stats`` write and read a
+its TFDS version, the transform config and a fingerprint of the dataset's files
+(``dataset_fingerprint``: names, sizes and modification times of the files in the version
+directory plus a hash of ``dataset_info.json``'s contents), so a dataset regenerated at the same
+path gets fresh statistics instead of the stale ones; ``save_stats``/``load_stats`` write and read a
 ``{dataset name: DatasetStatistics}`` file that travels with a checkpoint.
 """
 from __future__ import annotations
@@ -131,10 +134,34 @@ def _check_dim(x: np.ndarray, bounds: Bounds) -> None:
         raise ValueError(f"normalization: last dim {np.shape(x)[-1]} != statistics dim {bounds.q01.shape[0]}")
 
 
-def cache_key(dataset_path: str, version: str, transform: Mapping[str, Any]) -> str:
-    """A stable hash of what the statistics depend on."""
+def dataset_fingerprint(dataset_path) -> str:
+    """A cheap hash of a TFDS version directory's contents (no shard is read).
+
+    Covers every regular file directly in the directory (the TFRecord shards, ``features.json``,
+    ``dataset_info.json``): its name, size and modification time (ns), plus the SHA-256 of
+    ``dataset_info.json`` itself (which records each shard's length), so rewriting a dataset at
+    the same path changes it even when the file sizes happen to agree. "" for a missing directory.
+    """
+    p = pathlib.Path(dataset_path)
+    if not p.is_dir():
+        return ""
+    h = hashlib.sha256()
+    for f in sorted(p.iterdir(), key=lambda f: f.name):
+        if not f.is_file():
+            continue
+        st = f.stat()
+        h.update(f"{f.name}\0{st.st_size}\0{st.st_mtime_ns}\n".encode())
+    info = p / "dataset_info.json"
+    if info.is_file():
+        h.update(hashlib.sha256(info.read_bytes()).digest())
+    return h.hexdigest()[:16]
+
+
+def cache_key(dataset_path: str, version: str, transform: Mapping[str, Any], fingerprint: str = "") -> str:
+    """A stable hash of what the statistics depend on (``fingerprint``: ``dataset_fingerprint``)."""
     payload = json.dumps(
-        {"path": os.path.abspath(str(dataset_path)), "version": str(version), "transform": transform},
+        {"path": os.path.abspath(str(dataset_path)), "version": str(version), "transform": transform,
+         "files": str(fingerprint)},
         sort_keys=True, default=str,
     )
     return hashlib.sha256(payload.encode()).hexdigest()[:16]

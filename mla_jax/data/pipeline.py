@@ -20,8 +20,8 @@ from mla_jax.data import mixtures, reader
 from mla_jax.data import standardize as std
 from mla_jax.data.config import DataConfig, DatasetConfig
 from mla_jax.data.errors import DataError
-from mla_jax.data.normalization import (Bounds, DatasetStatistics, cache_key, default_cache_dir, read_cached,
-                                        write_cached)
+from mla_jax.data.normalization import (Bounds, DatasetStatistics, cache_key, dataset_fingerprint, default_cache_dir,
+                                        read_cached, write_cached)
 from mla_jax.data.registry import get_spec
 from mla_jax.data.samples import STAGES, SampleOptions, anchors_and_actions, episode_samples, sample_keys
 from mla_jax.data.text import tokenize_instructions
@@ -55,14 +55,17 @@ def dataset_statistics(
     """q01/q99 (and mean/std/min/max) of the actions and states the model sees, per dataset.
 
     Computed over the whole ``split`` (all processes agree) and cached as JSON under
-    ``config.stats_cache_dir``, keyed by dataset path, TFDS version and transform config.
+    ``config.stats_cache_dir``, keyed by dataset path, TFDS version, transform config and the
+    dataset files' fingerprint (``normalization.dataset_fingerprint``: a dataset regenerated at
+    the same path is recomputed).
     """
     reader.quiet_tensorflow()
     cache_dir = pathlib.Path(config.stats_cache_dir) if config.stats_cache_dir else default_cache_dir()
     out = {}
     for ds_cfg in config.datasets:
         builder = reader.open_builder(ds_cfg.path, ds_cfg.name)
-        key = cache_key(ds_cfg.path, str(builder.info.version), {"split": split, **_stats_transform(config, ds_cfg)})
+        key = cache_key(ds_cfg.path, str(builder.info.version), {"split": split, **_stats_transform(config, ds_cfg)},
+                        fingerprint=dataset_fingerprint(ds_cfg.path))
         cached = None if recompute else read_cached(cache_dir, ds_cfg.name, key)
         if cached is None:
             cached = _compute_statistics(config, ds_cfg, builder, split, key)
