@@ -142,3 +142,24 @@ def test_features_saturation_noise_and_zero_force():
     np.testing.assert_allclose(out[2], [10.0, 50.0, 0.6, 0.8, 30.0, 40.0], atol=1e-4)
     with pytest.raises(ValueError, match="geoms but"):
         tactile.pad_tactile(None, None, [1, 2], [1])
+
+
+def test_direction_zeroed_below_min_force():
+    """Shear under DIRECTION_MIN_FORCE has no direction: cos/sin read 0 (forces stay as they are)."""
+    thr = tactile.DIRECTION_MIN_FORCE
+    assert 0.01 <= thr <= 0.1
+    tiny = 0.3 * thr
+    f = jnp.array([[tiny, 0.0, 3.0], [-tiny, 0.0, 3.0], [0.0, -tiny, 0.0], [0.0, 0.0, 0.0],
+                   [0.606 * thr, 0.808 * thr, 2.0], [0.0, 0.4, 4.0]])
+    out = np.asarray(tactile.pad_features(f))
+    # A tiny shear flipping sign frame to frame reads the same direction terms: 0.
+    np.testing.assert_array_equal(out[:4, 2:4], 0.0)
+    np.testing.assert_allclose(out[:3, 1], tiny, rtol=1e-4)
+    np.testing.assert_allclose(out[0, 4:], [tiny, 0.0], atol=1e-7)
+    np.testing.assert_allclose(out[1, 4:], [-tiny, 0.0], atol=1e-7)
+    np.testing.assert_array_equal(out[3], 0.0)  # no contact is a clean zero
+    # Just above the threshold, the direction is a unit vector.
+    np.testing.assert_allclose(out[4, 2:4], [0.6, 0.8], atol=1e-4)
+    np.testing.assert_allclose(out[5, 2:4], [0.0, 1.0], atol=1e-6)
+    # The threshold is a parameter; 0 keeps any nonzero shear's direction.
+    np.testing.assert_allclose(np.asarray(tactile.pad_features(f[:1], direction_min_force=0.0))[0, 2:4], [1.0, 0.0], atol=1e-6)

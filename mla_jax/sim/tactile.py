@@ -13,7 +13,10 @@ pad site ``arm{i}_{left,right}_pad``):
 * t2 (site y): n x t1, so (t1, t2, n) is right-handed.
 
 F_t = |(F_t1, F_t2)| and theta = atan2(F_t2, F_t1) is the tangential direction, 0 along the
-fingertip (as in the Tashan-style tactile sensors); cos/sin are 0 when F_t is 0. The
+fingertip (as in the Tashan-style tactile sensors); cos/sin are 0 while F_t is below
+``DIRECTION_MIN_FORCE`` (0.05 N): the direction of a shear that small is jitter of a static
+squeeze or a contact onset (it often flips from one control step to the next), not a slip direction, and no contact should
+read as a clean zero rather than a random unit vector. The
 tangential force is the friction the object exerts on the pad, so it points the way the object
 slides relative to the pad.
 
@@ -41,6 +44,15 @@ from mujoco.mjx._src import support
 from mla_jax.sim.scene import ArmInfo
 
 TACTILE_SATURATION = 50.0  # newtons: a pad reports at most this much normal / tangential force
+# newtons of tangential force below which cos/sin(theta) read 0. The smallest shear a task means
+# is the weight of a held object split between two pads (the 80 g fragile box or stamp: ~0.4 N a
+# pad); sliding friction is mu F_n, several newtons. Measured over the experts' episodes
+# (lift_fragile, press_stamp, wipe_board, 2 episodes each, window-averaged forces): pads out of
+# contact read at most 0.0017 N of shear; in contact, steps whose shear stays under 0.05 N turn
+# their direction by more than 90 degrees from one control step to the next in 6-32% of steps
+# (42-100% under 0.005 N; static squeezes, contact onsets), against 1-7% above 0.2 N. 0.05 N is 30x the contact-free
+# level and 8x below the lightest real load.
+DIRECTION_MIN_FORCE = 0.05
 _EPS = 1e-6
 
 
@@ -65,9 +77,13 @@ def pad_forces_world(m: mjx.Model, d: mjx.Data, pad_geom_ids: jax.Array) -> jax.
     return total
 
 
-def pad_features(force_pad: jax.Array, saturation: float = TACTILE_SATURATION) -> jax.Array:
+def pad_features(
+    force_pad: jax.Array, saturation: float = TACTILE_SATURATION, direction_min_force: float = DIRECTION_MIN_FORCE
+) -> jax.Array:
     """Pad-frame force -> the 6 tactile values, with saturation.
 
+    cos/sin(theta) are 0 where the (saturated) tangential force is below ``direction_min_force``
+    newtons; F_t, F_t1 and F_t2 are reported as they are.
     force_pad: f32[..., 3] as (t1, t2, n) components -> f32[..., 6]
     """
     ft1, ft2, fn = force_pad[..., 0], force_pad[..., 1], force_pad[..., 2]
@@ -75,8 +91,8 @@ def pad_features(force_pad: jax.Array, saturation: float = TACTILE_SATURATION) -
     ft = jnp.sqrt(ft1**2 + ft2**2 + _EPS**2) - _EPS
     scale = jnp.minimum(1.0, saturation / jnp.maximum(ft, _EPS))
     ft1, ft2, ft = ft1 * scale, ft2 * scale, ft * scale
-    nonzero = ft > 1e-4
-    safe = jnp.where(nonzero, ft, 1.0)
+    nonzero = ft >= max(direction_min_force, 1e-6)
+    safe = jnp.sqrt(jnp.where(nonzero, ft1**2 + ft2**2, 1.0))  # the exact norm: a unit (cos, sin)
     cos = jnp.where(nonzero, ft1 / safe, 0.0)
     sin = jnp.where(nonzero, ft2 / safe, 0.0)
     return jnp.stack([fn, ft, cos, sin, ft1, ft2], -1)
