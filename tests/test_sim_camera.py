@@ -25,7 +25,7 @@ def _xml():
     <body name="box" pos="{' '.join(map(str, BOX_POS))}" euler="0 0 0.3">
       <geom name="box" type="box" size="{' '.join(map(str, BOX_HALF))}" rgba="0.9 0.1 0.1 1"/>
     </body>
-    <geom name="ball" type="sphere" size="{SPHERE_R}" pos="{' '.join(map(str, SPHERE_POS))}" rgba="0.1 0.2 0.9 1"/>
+    <geom name="ball" type="sphere" size="{SPHERE_R}" pos="{' '.join(map(str, SPHERE_POS))}" rgba="0.1 0.2 0.9 1" group="1"/>
     <camera name="front" pos="{' '.join(map(str, CAM.pos))}" xyaxes="{xy}" fovy="{CAM.fovy}"/>
   </worldbody>
 </mujoco>"""
@@ -40,7 +40,7 @@ def shot():
     dx = mjx.put_data(m, d)
     rgb, depth, points, gid = jax.jit(lambda dx: camera.render(mx, dx, CAM, 0))(dx)
     extr = camera.extrinsics(dx, 0)
-    return dict(m=m, d=d, rgb=np.asarray(rgb), depth=np.asarray(depth), points=np.asarray(points),
+    return dict(m=m, d=d, mx=mx, dx=dx, rgb=np.asarray(rgb), depth=np.asarray(depth), points=np.asarray(points),
                 gid=np.asarray(gid), k=camera.intrinsics(CAM), extr=np.asarray(extr))
 
 
@@ -145,3 +145,61 @@ def test_point_cloud_crop_and_fps(shot):
     small, nv = camera.point_cloud(pts, jnp.asarray(few), 8, ws)
     assert int(nv) == 3
     assert {tuple(p) for p in np.asarray(small).round(4)} <= {tuple(p) for p in np.asarray(pts[0, :3]).round(4)}
+
+
+def test_refined_cloud_samples_objects_densely(shot):
+    """camera_point_cloud: 2 x 2 rays over every kept pixel and its neighbours, group 1 dropped."""
+    m, mx, dx = shot["m"], shot["mx"], shot["dx"]
+    box, ball = m.geom("box").id, m.geom("ball").id
+    ws = camera.Workspace(low=(-0.5, -0.5, 0.001), high=(0.5, 0.5, 0.5), drop_groups=(), supersample=2)
+    kept_px = (np.isin(shot["gid"], [box, ball]) & (shot["points"][..., 2] >= 0.001)).sum()
+    cloud, nv = jax.jit(lambda dx: camera.camera_point_cloud(mx, dx, CAM, 0, 512, ws))(dx)
+    cloud, nv = np.asarray(cloud), int(nv)
+    # About 4 hits per kept pixel (edge pixels lose some sub-rays, their neighbours add some).
+    assert 3.5 * kept_px < nv < 4.5 * kept_px, (nv, kept_px)
+    on_ball = np.abs(np.linalg.norm(cloud - SPHERE_POS, axis=-1) - SPHERE_R) < 1e-3
+    on_box = np.abs(_box_sdf(cloud)) < 1e-3
+    assert np.all(on_ball | on_box) and on_ball.sum() > 50 and on_box.sum() > 100
+    # Dropping group 1 (the ball) leaves the box alone; the ball still occludes what is behind it.
+    ws_drop = camera.Workspace(low=ws.low, high=ws.high, drop_groups=(1,), supersample=2)
+    np.testing.assert_array_equal(camera.kept_geoms(mx, ws_drop), np.asarray(m.geom_group) != 1)
+    cloud2, nv2 = jax.jit(lambda dx: camera.camera_point_cloud(mx, dx, CAM, 0, 512, ws_drop))(dx)
+    cloud2 = np.asarray(cloud2)
+    assert np.all(np.abs(_box_sdf(cloud2)) < 1e-3) and 0 < int(nv2) < nv
+    # supersample 1: the image's own kept hits.
+    ws1 = camera.Workspace(low=ws.low, high=ws.high, drop_groups=(), supersample=1)
+    _, nv1 = camera.camera_point_cloud(mx, dx, CAM, 0, 512, ws1, jnp.asarray(shot["points"]), jnp.asarray(shot["gid"]))
+    assert int(nv1) == kept_px
+
+
+def test_refine_hits_go_through_sub_pixel_centres(shot):
+    mx, dx, k, extr = shot["mx"], shot["dx"], shot["k"], shot["extr"]
+    rows, cols = np.nonzero(shot["gid"] == shot["m"].geom("box").id)
+    pick = np.arange(0, len(rows), max(1, len(rows) // 20))
+    pixel = jnp.asarray(rows[pick] * CAM.width + cols[pick], jnp.int32)
+    used = jnp.arange(len(pick)) < len(pick) - 1  # the last slot unused
+    pts, gid = camera.refine_hits(mx, dx, CAM, 0, pixel, used, 2)
+    pts, gid = np.asarray(pts).reshape(len(pick), 4, 3), np.asarray(gid).reshape(len(pick), 4)
+    assert np.all(gid[-1] == -1) and np.all(gid[:-1] >= 0)
+    cam = pts[:-1] @ extr[:3, :3].T + extr[:3, 3]
+    uv = cam @ k.T
+    uv = uv[..., :2] / uv[..., 2:]
+    want = np.stack([cols[pick][:-1, None] + np.array([0.25, 0.75, 0.25, 0.75]),
+                     rows[pick][:-1, None] + np.array([0.25, 0.25, 0.75, 0.75])], -1)
+    np.testing.assert_allclose(uv, want, atol=0.02)
+
+
+def test_point_cloud_overflow_keeps_a_spread_subset():
+    """More hits than max_candidates: FPS runs on a pseudo-random subset, num_valid counts all."""
+    rng = np.random.default_rng(0)
+    pts = jnp.asarray(rng.uniform(-0.1, 0.1, (64, 64, 3)).astype(np.float32) + np.array([0, 0, 0.2], np.float32))
+    gid = jnp.zeros((64, 64), jnp.int32).at[:32].set(-1)  # top half misses: 2048 valid in the bottom rows
+    ws = camera.Workspace(low=(-1, -1, 0), high=(1, 1, 1), max_candidates=1024)
+    cloud, nv = camera.point_cloud(pts, gid, 256, ws)
+    assert int(nv) == 2048
+    cloud = np.asarray(cloud)
+    flat = np.asarray(pts).reshape(-1, 3)
+    idx = [int(np.nonzero(np.all(flat == c, -1))[0][0]) for c in cloud]
+    assert len(set(idx)) == 256 and min(idx) >= 32 * 64  # distinct valid points only
+    rows = np.asarray(idx) // 64
+    assert rows.min() < 36 and rows.max() > 60  # drawn from all over the valid rows, not the first ones

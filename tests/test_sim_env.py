@@ -149,9 +149,15 @@ def test_observation_fields(env, rolled):
     # The fingertip midpoint is the tcp site up to the soft finger coupling (< 2 mm).
     np.testing.assert_allclose(np.asarray(obs.fingertip_pos[:, :, 0]), np.asarray(obs.state[..., :3]), atol=2e-3)
     np.testing.assert_allclose(np.asarray(obs.joint_pos[:, 0, :7]), np.broadcast_to(np.asarray(env.scene.home_qpos[:7]), (2, 7)), atol=1e-5)
-    assert int(obs.num_valid_points.min()) > 1024  # table top + arm + cube
+    # The cloud keeps what lies above the table inside the workspace box, without the arm's
+    # links: at home (gripper 0.5 m up, outside the box) that is the cube alone, cast at 2x2
+    # rays per pixel (the cube covers ~18 pixels of this 64 x 64 view).
+    nv = np.asarray(obs.num_valid_points)
+    assert nv[:, 0].min() >= 40 and nv.max() < 1024
     pc = np.asarray(obs.point_cloud)
-    assert pc[..., 2].min() >= -0.005 - 1e-6 and pc[..., 0].min() >= 0.05 - 1e-6
+    ws = env.workspace
+    assert np.all(pc >= np.asarray(ws.low) - 1e-6) and np.all(pc <= np.asarray(ws.high) + 1e-6)
+    assert pc[..., 2].min() >= 0.001 - 1e-6  # no table point
     adr = env.mj_model.jnt_qposadr[env.mj_model.body_jntadr[env.scene.object_body_ids["cube"]]]
     for b in range(2):
         cube = np.asarray(final.data.qpos[b, adr : adr + 3])
@@ -159,8 +165,10 @@ def test_observation_fields(env, rolled):
         pts, valid = unproject_depth(obs.depth[b, :1], obs.intrinsics[b, :1], obs.extrinsics[b, :1])
         seen = np.all(np.abs(np.asarray(pts[0]) - cube) < 0.021, -1) & np.asarray(valid[0])
         assert seen.sum() >= 4
-        # ... and farthest point sampling keeps some of it (it stands out of the table plane).
-        assert (np.all(np.abs(pc[b, 0] - cube) < 0.021, -1) & (pc[b, 0, :, 2] > 0.01)).sum() >= 1
+        # ... and at reset every cloud point lies on it (the cube has not moved by the last step).
+        on_cube = np.all(np.abs(pc[b, 0] - cube) < 0.021, -1)
+        assert on_cube.all()
+        assert len(np.unique(pc[b, 0].round(5), axis=0)) == nv[b, 0]  # every kept point once, then repeats
     # Its red colour shows up in the image (the table is brown, the arm grey).
     img = np.asarray(obs.image[:, 0]).astype(int)
     assert ((img[..., 0] > 2 * img[..., 1] + 40) & (img[..., 2] < 60)).sum(axis=(1, 2)).min() >= 4

@@ -6,7 +6,7 @@ Public surface:
   ``SceneInfo``/``ArmInfo`` (ids), ``OBJECT_CONTACT_ATTRS`` for XML-fragment objects.
 * ``control``: actions -> joint targets (``ik_targets``), ``arm_state``, ``tcp_pose``, Euler helpers.
 * ``tactile``: ``tactile_readings`` (f32[A, 12]), ``pad_tactile``, ``pad_features``.
-* ``camera``: ``render``, ``intrinsics``, ``extrinsics``, ``point_cloud``, ``Workspace``.
+* ``camera``: ``render``, ``intrinsics``, ``extrinsics``, ``point_cloud``, ``camera_point_cloud``, ``Workspace``.
 * ``task_api``: the ``Task`` protocol, ``TaskInit``, ``FreeTask``.
 * ``env``: ``make_env``/``RigEnv`` (``reset``, ``step``, ``observe``), ``SimState``,
   ``RigObservation``, ``make_rollout``/``rollout``.

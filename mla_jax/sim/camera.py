@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Sequence
+from typing import Optional, Sequence, Tuple
 
 import jax
 import jax.numpy as jnp
@@ -39,15 +39,33 @@ _PLANE, _SPHERE, _CAPSULE, _ELLIPSOID, _BOX = 0, 2, 3, 4, 6
 
 @dataclasses.dataclass(frozen=True)
 class Workspace:
-    """Axis-aligned world box kept in the point cloud.
+    """What the point cloud keeps, and how densely it samples it.
 
-    The default spans the table top (surface included): at 64x64 the objects and the arm
-    alone give only ~100 valid pixels, so a cloud without the table would be mostly repeats.
-    Raise ``low[2]`` above 0 to cut the table.
+    Crop: hits inside the axis-aligned world box ``[low, high]`` on geoms whose group is not in
+    ``drop_groups``. The default box is the work area above the table top: from 1 mm over the
+    table (whose own hits lie at z = 0 to float precision; the thinnest object,
+    ``press_stamp``'s paper, stands 2 mm tall) to 0.35 m (lifted objects reach 0.22 m; the
+    gripper is kept while it holds or approaches them, not at home 0.5 m up), over x in
+    [0.2, 0.8], y in [-0.4, 0.4] (every task's objects and, in ``bimanual_lift``, both grippers).
+    Group 1 holds the arm's link visuals (``mla_jax.sim.scene``), which are dropped: they still
+    occlude what lies behind them, but the cloud keeps the objects and the gripper (hand,
+    fingers, pads), not the table or the arm.
+
+    Density: the objects cover a few dozen pixels of the 64 x 64 image, so every pixel whose
+    hit is kept, or that neighbours one (3 x 3), is ray-cast again with ``supersample`` x
+    ``supersample`` rays spread over it (the density of a ``supersample`` times finer image there,
+    without casting the rest of the image again), at most ``max_refined_pixels`` of them (the
+    kept pixels first, then their neighbours, each set in a fixed pseudo-random order if it
+    overflows). ``supersample = 1`` uses the image's own hits. ``max_candidates`` bounds what
+    farthest point sampling scans (a fixed pseudo-random subset of the kept points beyond it).
     """
 
-    low: Sequence[float] = (0.05, -0.6, -0.005)
-    high: Sequence[float] = (0.95, 0.6, 0.7)
+    low: Sequence[float] = (0.2, -0.4, 0.001)
+    high: Sequence[float] = (0.8, 0.4, 0.35)
+    drop_groups: Tuple[int, ...] = (1,)
+    supersample: int = 2
+    max_refined_pixels: int = 1024
+    max_candidates: int = 2048
 
 
 def intrinsics(cam: CameraSpec) -> np.ndarray:
@@ -102,6 +120,24 @@ def _geom_colour(m: mjx.Model, gid: jax.Array) -> jax.Array:
     return jnp.where(matid >= 0, mat_rgb, geom_rgb)
 
 
+def _cast(m: mjx.Model, d: mjx.Data, cam_id: int, rays_cv: jax.Array) -> tuple:
+    """Casts camera ``cam_id``'s rays given in its OpenCV frame (any z > 0 scale), f32[P, 3].
+
+    Returns unit world directions f32[P, 3], hit distances f32[P] (0 on a miss), geom ids
+    i32[P] (-1 on a miss) and world hit points f32[P, 3] (the camera position on a miss).
+    """
+    unit_cv = rays_cv / jnp.linalg.norm(rays_cv, axis=-1, keepdims=True)
+    cam_rot = d.cam_xmat[cam_id].reshape(3, 3)
+    flat = unit_cv @ (cam_rot @ jnp.asarray(_CV_FROM_MJ, jnp.float32)).T  # f32[P, 3]
+    origin = d.cam_xpos[cam_id]
+    # Group 0-2 only: sites are not geoms anyway, but tasks may hide helper geoms in group 3+.
+    dist, gid = jax.vmap(lambda v: mjx.ray(m, d, origin, v, geomgroup=(1, 1, 1, 0, 0, 0)))(flat)
+    hit = dist >= 0.0
+    dist = jnp.where(hit, dist, 0.0)
+    points = origin + dist[:, None] * flat
+    return flat, dist, jnp.where(hit, gid, -1).astype(jnp.int32), points
+
+
 def render(m: mjx.Model, d: mjx.Data, cam: CameraSpec, cam_id: int) -> tuple:
     """Ray-casts one camera.
 
@@ -110,18 +146,10 @@ def render(m: mjx.Model, d: mjx.Data, cam: CameraSpec, cam_id: int) -> tuple:
       ``points f32[H, W, 3]`` world-frame hit points (camera position on a miss) and
       ``geom_id i32[H, W]`` (segmentation: the geom each ray hit, -1 on a miss).
     """
-    rays_cv = jnp.asarray(_pixel_rays_cv(cam))  # f32[H, W, 3]
-    norm = jnp.linalg.norm(rays_cv, axis=-1, keepdims=True)
-    unit_cv = rays_cv / norm
-    cam_rot = d.cam_xmat[cam_id].reshape(3, 3)
-    world_dirs = unit_cv @ (cam_rot @ jnp.asarray(_CV_FROM_MJ, jnp.float32)).T  # f32[H, W, 3]
-    origin = d.cam_xpos[cam_id]
-    flat = world_dirs.reshape(-1, 3)
-    # Group 0-2 only: sites are not geoms anyway, but tasks may hide helper geoms in group 3+.
-    dist, gid = jax.vmap(lambda v: mjx.ray(m, d, origin, v, geomgroup=(1, 1, 1, 0, 0, 0)))(flat)
-    hit = dist >= 0.0
-    dist = jnp.where(hit, dist, 0.0)
-    points = origin + dist[:, None] * flat
+    h, w = cam.height, cam.width
+    rays_cv = jnp.asarray(_pixel_rays_cv(cam)).reshape(-1, 3)  # z = 1
+    flat, dist, gid, points = _cast(m, d, cam_id, rays_cv)
+    hit = gid >= 0
     safe_gid = jnp.maximum(gid, 0)
     normals = jax.vmap(lambda g, p: _surface_normal(m, d, g, p))(safe_gid, points)
     # A ray sees the side of the surface facing it.
@@ -130,29 +158,133 @@ def render(m: mjx.Model, d: mjx.Data, cam: CameraSpec, cam_id: int) -> tuple:
     colour = jax.vmap(lambda g: _geom_colour(m, g))(safe_gid)
     shaded = colour * (AMBIENT + (1.0 - AMBIENT) * lambert[:, None])
     rgb = jnp.where(hit[:, None], shaded, jnp.asarray(BACKGROUND, jnp.float32))
-    h, w = cam.height, cam.width
-    depth = dist.reshape(h, w) / norm[..., 0]
+    depth = (dist / jnp.linalg.norm(rays_cv, axis=-1)).reshape(h, w)
     return (
         jnp.clip(rgb, 0.0, 1.0).reshape(h, w, 3),
         depth,
         points.reshape(h, w, 3),
-        gid.reshape(h, w).astype(jnp.int32),
+        gid.reshape(h, w),
     )
 
 
-def point_cloud(
-    points: jax.Array, geom_id: jax.Array, num_points: int = 1024, workspace: Workspace = Workspace()
-) -> tuple:
-    """Workspace crop + farthest point sampling of a camera's hit points.
+def _kept(points: jax.Array, geom_id: jax.Array, workspace: Workspace, keep_geom: Optional[np.ndarray]) -> jax.Array:
+    """bool[...] hits inside the workspace box on kept geoms. points f32[..., 3], geom_id i32[...]."""
+    low, high = jnp.asarray(workspace.low, jnp.float32), jnp.asarray(workspace.high, jnp.float32)
+    valid = (geom_id >= 0) & jnp.all((points >= low) & (points <= high), -1)
+    if keep_geom is not None:
+        valid = valid & jnp.asarray(keep_geom)[jnp.maximum(geom_id, 0)]
+    return valid
 
-    points: f32[H, W, 3], geom_id: i32[H, W] (-1 = no hit) -> ``(cloud f32[num_points, 3], num_valid i32[])``.
-    With fewer valid points than ``num_points`` the cloud repeats its first point (see
-    ``mla_jax.geometry.farthest_point_sample``); it is all zeros when no point is valid.
+
+def kept_geoms(m: mjx.Model, workspace: Workspace) -> Optional[np.ndarray]:
+    """bool[ngeom]: geoms whose hits the cloud may keep (None: all)."""
+    if not workspace.drop_groups:
+        return None
+    return ~np.isin(np.asarray(m.geom_group), np.asarray(workspace.drop_groups))
+
+
+def _first_slots(mask: jax.Array, size: int, order: np.ndarray) -> tuple:
+    """Indices of up to ``size`` True entries of flat ``mask``, taken in ``order``; and their count."""
+    (slot,) = jnp.nonzero(mask[order], size=size, fill_value=0)
+    return jnp.asarray(order)[slot], jnp.minimum(jnp.sum(mask), size)
+
+
+def point_cloud(
+    points: jax.Array,
+    geom_id: jax.Array,
+    num_points: int = 1024,
+    workspace: Workspace = Workspace(),
+    keep_geom: Optional[np.ndarray] = None,
+) -> tuple:
+    """Workspace crop + farthest point sampling of hit points.
+
+    points: f32[..., 3], geom_id: i32[...] (-1 = no hit; same leading shape, e.g. a camera's
+    [H, W]), keep_geom: optional bool[ngeom] (see ``kept_geoms``)
+    -> ``(cloud f32[num_points, 3], num_valid i32[])``.
+    ``num_valid`` counts the kept hits. With fewer of them than ``num_points`` the cloud
+    repeats its first point (see ``mla_jax.geometry.farthest_point_sample``); it is all zeros
+    when none is kept. With more than ``workspace.max_candidates`` hits, the kept ones are first
+    gathered into that many slots (a fixed pseudo-random subset when more are kept), so FPS
+    scans that many.
     """
     flat = points.reshape(-1, 3)
-    low, high = jnp.asarray(workspace.low), jnp.asarray(workspace.high)
-    valid = (geom_id.reshape(-1) >= 0) & jnp.all((flat >= low) & (flat <= high), -1)
-    idx = farthest_point_sample(flat[None], num_points, valid[None])[0]
+    valid = _kept(flat, geom_id.reshape(-1), workspace, keep_geom)
     n_valid = jnp.sum(valid).astype(jnp.int32)
+    cap = max(int(workspace.max_candidates), num_points)
+    if flat.shape[0] > cap:
+        # A fixed shuffle, so an overflow drops kept points uniformly rather than the last ones.
+        order = np.random.default_rng(0).permutation(flat.shape[0]).astype(np.int32)
+        keep, count = _first_slots(valid, cap, order)
+        valid = jnp.arange(cap) < count
+        flat = flat[keep]
+    idx = farthest_point_sample(flat[None], num_points, valid[None])[0]
     cloud = jnp.where(n_valid > 0, flat[idx], 0.0)
     return cloud.astype(jnp.float32), n_valid
+
+
+def refine_hits(
+    m: mjx.Model, d: mjx.Data, cam: CameraSpec, cam_id: int, pixel: jax.Array, used: jax.Array, factor: int
+) -> tuple:
+    """Ray-casts ``factor x factor`` rays over each given pixel of camera ``cam_id``.
+
+    pixel: i32[K] flat (row-major) pixel indices at ``cam``'s resolution; used: bool[K] which
+    slots are real. Sub-ray ``(i, j)`` of pixel (row r, column c) goes through the image point
+    ``(c + (j + 0.5) / factor, r + (i + 0.5) / factor)``.
+    -> ``(points f32[K * factor^2, 3], geom_id i32[K * factor^2])``, geom -1 on unused slots.
+    """
+    w = cam.width
+    k = intrinsics(cam)
+    off = (np.arange(factor, dtype=np.float32) + 0.5) / factor
+    dv, du = np.meshgrid(off, off, indexing="ij")
+    u = (pixel % w).astype(jnp.float32)[:, None] + du.reshape(-1)[None]  # f32[K, f^2]
+    v = (pixel // w).astype(jnp.float32)[:, None] + dv.reshape(-1)[None]
+    rays_cv = jnp.stack([(u - k[0, 2]) / k[0, 0], (v - k[1, 2]) / k[1, 1], jnp.ones_like(u)], -1).reshape(-1, 3)
+    _, _, gid, points = _cast(m, d, cam_id, rays_cv)
+    gid = jnp.where(jnp.repeat(used, factor * factor), gid, -1)
+    return points, gid
+
+
+def _dilate3(mask: jax.Array) -> jax.Array:
+    """3 x 3 binary dilation of bool[H, W]."""
+    p = jnp.pad(mask, 1)
+    h, w = mask.shape
+    out = mask
+    for dr in range(3):
+        for dc in range(3):
+            out = out | p[dr : dr + h, dc : dc + w]
+    return out
+
+
+def camera_point_cloud(
+    m: mjx.Model,
+    d: mjx.Data,
+    cam: CameraSpec,
+    cam_id: int,
+    num_points: int = 1024,
+    workspace: Workspace = Workspace(),
+    points: Optional[jax.Array] = None,
+    geom_id: Optional[jax.Array] = None,
+) -> tuple:
+    """The point cloud of camera ``cam_id``: the image's kept hits refined by ``workspace.supersample``.
+
+    ``points``/``geom_id``: the camera's hits from ``render`` (cast here when not given).
+    -> ``(cloud f32[num_points, 3], num_valid i32[])``: ``num_valid`` counts the kept hits the
+    cloud was sampled from (of the refining rays when ``supersample > 1``).
+    """
+    if points is None or geom_id is None:
+        _, _, points, geom_id = render(m, d, cam, cam_id)
+    keep_geom = kept_geoms(m, workspace)
+    factor = int(workspace.supersample)
+    if factor <= 1:
+        return point_cloud(points, geom_id, num_points, workspace, keep_geom)
+    kept = _kept(points, geom_id, workspace, keep_geom)  # bool[H, W]
+    ring = _dilate3(kept) & ~kept
+    # Kept pixels first (all of them unless there are more than the budget), then their neighbours.
+    budget = int(workspace.max_refined_pixels)
+    order = np.random.default_rng(1).permutation(kept.size).astype(np.int32)
+    k_idx, k_count = _first_slots(kept.reshape(-1), budget, order)
+    r_idx, r_count = _first_slots(ring.reshape(-1), budget, order)
+    slots = jnp.arange(budget)
+    pixel = jnp.where(slots < k_count, k_idx, r_idx[jnp.maximum(slots - k_count, 0)])
+    pts, gid = refine_hits(m, d, cam, cam_id, pixel, slots < k_count + r_count, factor)
+    return point_cloud(pts, gid, num_points, workspace, keep_geom)

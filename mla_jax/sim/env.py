@@ -179,7 +179,9 @@ class RigEnv:
         m, d, scene = self.mjx_model, state.data, self.scene
         cam = scene.main_camera
         rgb, depth, points, geom_id = camera_lib.render(m, d, cam, scene.camera_ids[0])
-        cloud, n_valid = camera_lib.point_cloud(points, geom_id, self.num_points, self.workspace)
+        cloud, n_valid = camera_lib.camera_point_cloud(
+            m, d, cam, scene.camera_ids[0], self.num_points, self.workspace, points, geom_id
+        )
         if len(scene.cameras) > 1:
             wrist_rgb, _, _, _ = camera_lib.render(m, d, scene.cameras[1], scene.camera_ids[1])
         else:

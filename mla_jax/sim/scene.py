@@ -25,6 +25,11 @@ between the pads, with axes equal to the world axes at the home posture (gripper
 down, fingers opening along world x), so the state's Euler angles are near 0 in the usual
 top-down grasps instead of near the +-pi wrap; the approach direction is the site's -z.
 
+Geom groups: the arm links' visual capsules (``arm{i}_link{k}_vis``) are in group
+``ARM_LINK_GROUP`` = 1, everything else (table, objects, hand, fingers, pads) in group 0. The
+camera renders both; the point cloud drops group 1 (``mla_jax.sim.camera.Workspace``), so it
+holds the objects and the gripper.
+
 Collision filtering (the main cost lever in MJX, which evaluates every candidate pair every
 step): contype/conaffinity bits are
 
@@ -58,6 +63,7 @@ ARM_JOINTS = 7
 FINGER_JOINTS = 2
 FINGER_RANGE = 0.04  # metres of travel per finger; gripper opening 1.0 = fully open
 ARM_BASE_Y_DUAL = 0.3
+ARM_LINK_GROUP = 1  # geom group of the arm links' visual capsules (everything else: group 0)
 
 # Panda home posture (menagerie keyframe "home"), fingers open.
 HOME_QPOS = (0.0, 0.0, 0.0, -1.57079, 0.0, 1.57079, -0.7853)
@@ -193,9 +199,10 @@ def _lookat_xyaxes(pos, lookat) -> tuple:
 
 
 def _capsule(name, p0, p1, radius, rgba="0.92 0.92 0.92 1") -> str:
+    # Group ARM_LINK_GROUP: seen by the camera, left out of the point cloud (camera.Workspace).
     return (
         f'<geom name="{name}" type="capsule" fromto="{_fmt(p0)} {_fmt(p1)}" size="{radius}" '
-        f'rgba="{rgba}" {_VISUAL_ATTRS} mass="0"/>'
+        f'rgba="{rgba}" {_VISUAL_ATTRS} group="{ARM_LINK_GROUP}" mass="0"/>'
     )
 
 
