@@ -83,3 +83,43 @@ def test_cache_key_and_cache_files(tmp_path):
     write_cached(tmp_path, "x", s)
     back = read_cached(tmp_path, "x", k1)
     np.testing.assert_array_equal(back.state.q01, s.state.q01)
+
+
+def test_minmax_rule_keeps_every_sample_inside_and_margin():
+    """States: [min, max] widened by the margin, so the data's extremes (the home pose) are not clipped."""
+    from mla_jax.data.normalization import STATE_MARGIN
+
+    rng = np.random.default_rng(3)
+    x = rng.normal(size=(400, 7)).astype(np.float32)
+    x[0, :3] = x[:, :3].max(0) + 0.5  # an extreme first frame, as every rig episode's home pose
+    b = Bounds.from_samples(x, rule="minmax")
+    w = b.max - b.min
+    np.testing.assert_allclose(b.low, b.min - STATE_MARGIN * w, rtol=1e-6)
+    np.testing.assert_allclose(b.high, b.max + STATE_MARGIN * w, rtol=1e-6)
+    n = normalize(x, b)
+    edge = 1.0 / (1.0 + 2 * STATE_MARGIN)
+    assert np.abs(n[:, b.mask]).max() <= edge + 1e-5 and np.abs(n[:, b.mask]).max() < 1.0
+    np.testing.assert_allclose(n[0, :3], edge, atol=1e-5)  # the extreme sits at 0.83, not at the clip
+    np.testing.assert_allclose(unnormalize(n, b), x, atol=1e-5)  # nothing was clipped
+    # The quantile rule (actions) saturates that frame.
+    assert np.all(normalize(x, Bounds.from_samples(x))[0, :3] == 1.0)
+    with pytest.raises(ValueError, match="rule"):
+        Bounds.from_samples(x, rule="nope")
+    # A dimension constant in the data maps to 0 (unit half-width), not to an edge.
+    c = np.ones((5, 7), np.float32)
+    np.testing.assert_allclose(normalize(c, Bounds.from_samples(c, rule="minmax"))[:, :6], 0.0, atol=1e-6)
+
+
+def test_bounds_json_with_and_without_low_high():
+    x = np.random.default_rng(4).normal(size=(50, 7))
+    b = Bounds.from_samples(x, rule="minmax")
+    back = Bounds.from_json(json.loads(json.dumps(b.to_json())))
+    np.testing.assert_array_equal(back.low, b.low)
+    np.testing.assert_array_equal(normalize(x.astype(np.float32), back), normalize(x.astype(np.float32), b))
+    # Statistics saved before low/high existed keep normalizing over [q01, q99], as they were trained.
+    old = {k: v for k, v in b.to_json().items() if k not in ("low", "high")}
+    legacy = Bounds.from_json(old)
+    assert legacy.low is None and legacy.high is None
+    np.testing.assert_array_equal(normalize(x.astype(np.float32), legacy),
+                                  normalize(x.astype(np.float32), Bounds.from_samples(x)))
+    assert "low" not in Bounds.from_samples(x).to_json()

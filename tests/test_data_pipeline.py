@@ -139,6 +139,44 @@ def test_statistics_recomputed_when_dataset_regenerated_at_same_path(tmp_path):
     assert dataset_fingerprint(tmp_path / "missing") == ""
 
 
+def test_state_bounds_hold_every_frame_inside_and_match_the_evaluator(rig_dir, tmp_path):
+    """State bounds: min/max over every frame + margin; samples and rig_to_model_observation agree."""
+    import jax.numpy as jnp
+
+    from mla_jax.data.normalization import STATE_MARGIN, normalize
+    from mla_jax.evaluation.rollout import rig_to_model_observation
+    from mla_jax.model.config import mla_config
+    from mla_jax.sim.env import RigObservation
+
+    stats = dataset_statistics(_config(rig_dir, tmp_path))["mla_rig_push"]
+    sb = stats.state
+    states = np.concatenate([synthetic.episode(FRAMES, image_size=IMG, num_points=PTS, seed=s)["observation"]["state"]
+                             for s in range(4)])
+    np.testing.assert_allclose(sb.min, states.min(0), atol=1e-6)  # every frame, not only the anchors
+    varies = sb.max - sb.min > 1e-6
+    np.testing.assert_allclose(sb.low[varies], (sb.min - STATE_MARGIN * (sb.max - sb.min))[varies], atol=1e-6)
+    n = normalize(states, sb)
+    np.testing.assert_allclose(n[:, ~varies & sb.mask], 0.0, atol=1e-6)  # constant dims map to 0
+    assert np.abs(n[:, sb.mask]).max() < 0.84  # the extremes (first frames included) sit at +-0.83
+    # The training samples' states and the evaluator's use the same rule.
+    for b in _batches(_config(rig_dir, tmp_path), stage="sft"):
+        got = b.observation.state[:, sb.mask]
+        assert np.abs(got).max() < 0.84
+        # each sample's state is one of the frames normalized by the same bounds
+        assert all(np.abs(n[:, sb.mask] - row).max(1).min() < 1e-5 for row in got)
+    cfg = mla_config("tiny")
+    rig = RigObservation(
+        image=jnp.zeros((len(states), 64, 64, 3), jnp.uint8), wrist_image=jnp.zeros((len(states), 64, 64, 3), jnp.uint8),
+        depth=jnp.zeros((len(states), 64, 64)), point_cloud=jnp.zeros((len(states), cfg.num_points, 3)),
+        num_valid_points=jnp.zeros((len(states),), jnp.int32), tactile=jnp.zeros((len(states), 1, 12)),
+        state=jnp.asarray(states), joint_pos=jnp.zeros((len(states), 9)), joint_vel=jnp.zeros((len(states), 9)),
+        fingertip_pos=jnp.zeros((len(states), 1, 3)), intrinsics=jnp.broadcast_to(jnp.eye(3), (len(states), 3, 3)),
+        extrinsics=jnp.broadcast_to(jnp.eye(4), (len(states), 4, 4)))
+    tokens = jnp.zeros((len(states), cfg.max_text_len), jnp.int32)
+    obs = rig_to_model_observation(rig, tokens, jnp.ones_like(tokens, bool), cfg, sb)
+    np.testing.assert_allclose(np.asarray(obs.state), n, atol=1e-6)
+
+
 def test_same_seed_same_batches(rig_dir, tmp_path):
     cfg = _config(rig_dir, tmp_path, shuffle_buffer=16, episode_shuffle_buffer=4)
     kw = dict(shuffle=True, repeat=True, limit=4, stage="sft")

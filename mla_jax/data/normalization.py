@@ -1,8 +1,20 @@
-"""q01/q99 bounds normalization of actions and states, and its JSON cache.
+"""Bounds normalization of actions and states, and its JSON cache.
 
-``normalize``: ``a_n = clip(2 (a - q01) / (q99 - q01 + 1e-8) - 1, -1, 1)`` on the normalized
+``normalize``: ``a_n = clip(2 (a - low) / (high - low + 1e-8) - 1, -1, 1)`` on the normalized
 dims; the gripper dims (index 6 of every 7) pass through untouched. ``unnormalize`` inverts it
 on [-1, 1] (inputs are clipped first, as the policy's samples can overshoot).
+
+The range ``[low, high]`` (``Bounds.low``/``Bounds.high``) depends on the quantity:
+
+* actions: ``[q01, q99]`` (``rule="quantile"``): the rare large deltas saturate at +-1;
+* states: the data's ``[min, max]`` widened by ``STATE_MARGIN`` of its width on each side
+  (``rule="minmax"``): a state's extremes are real poses, not outliers (the rig's home pose,
+  where every episode starts, is the highest and farthest tcp position of the data), so no
+  state seen in the data is clipped and every one maps inside
+  ``[-1 / (1 + 2 m), 1 / (1 + 2 m)]`` = [-0.83, 0.83], leaving room for a policy that strays
+  a little beyond the demonstrations.
+
+Bounds saved before ``low``/``high`` existed read back as ``[q01, q99]``, as they were used.
 
 Statistics are computed once per dataset over the transformed actions/states the model sees
 and cached as ``<cache_dir>/<dataset>_<key>.json``, where the key hashes the dataset path,
@@ -28,11 +40,16 @@ import numpy as np
 from mla_jax.types import ACTION_DIM_PER_ARM
 
 EPS = 1e-8
+STATE_MARGIN = 0.1  # fraction of the data's range added below its min and above its max (states)
+RULES = ("quantile", "minmax")
 
 
 @dataclasses.dataclass(frozen=True)
 class Bounds:
-    """Per-dimension statistics of one quantity (all f32[D]); ``mask`` True = normalized."""
+    """Per-dimension statistics of one quantity (all f32[D]); ``mask`` True = normalized.
+
+    ``low``/``high``: the range ``normalize`` maps to [-1, 1] (None: ``q01``/``q99``).
+    """
 
     q01: np.ndarray
     q99: np.ndarray
@@ -41,32 +58,59 @@ class Bounds:
     min: np.ndarray
     max: np.ndarray
     mask: np.ndarray
+    low: Optional[np.ndarray] = None
+    high: Optional[np.ndarray] = None
+
+    @property
+    def lo(self) -> np.ndarray:
+        return self.q01 if self.low is None else self.low
+
+    @property
+    def hi(self) -> np.ndarray:
+        return self.q99 if self.high is None else self.high
 
     @classmethod
-    def from_samples(cls, x: np.ndarray, mask: Optional[np.ndarray] = None) -> "Bounds":
-        """x: f32[N, D] samples (N >= 1). mask: bool[D], default: every 7th dim (gripper) kept."""
+    def from_samples(
+        cls, x: np.ndarray, mask: Optional[np.ndarray] = None, *, rule: str = "quantile", margin: float = STATE_MARGIN
+    ) -> "Bounds":
+        """x: f32[N, D] samples (N >= 1). mask: bool[D], default: every 7th dim (gripper) kept.
+
+        rule: "quantile" normalizes over [q01, q99]; "minmax" over [min - margin w, max + margin w]
+        with w = max - min (``margin`` is used by "minmax" only; a dimension constant in the data
+        gets [value - 1, value + 1], so it maps to 0).
+        """
+        if rule not in RULES:
+            raise ValueError(f"Bounds rule must be one of {RULES}, got {rule!r}")
         x = np.asarray(x, np.float64)
         if x.ndim != 2 or x.shape[0] == 0:
             raise ValueError(f"Bounds.from_samples needs f32[N>=1, D], got shape {x.shape}")
         if mask is None:
             mask = gripper_mask(x.shape[1])
         f = lambda v: np.asarray(v, np.float32)
+        lo, hi = x.min(0), x.max(0)
+        low = high = None
+        if rule == "minmax":
+            width = hi - lo
+            # A dimension constant in the data gets a unit half-width around its value (it maps to 0).
+            pad = np.where(width > 1e-6, margin * width, 1.0)
+            low, high = f(lo - pad), f(hi + pad)
         return cls(
             q01=f(np.quantile(x, 0.01, axis=0)), q99=f(np.quantile(x, 0.99, axis=0)),
-            mean=f(x.mean(0)), std=f(x.std(0)), min=f(x.min(0)), max=f(x.max(0)),
-            mask=np.asarray(mask, bool),
+            mean=f(x.mean(0)), std=f(x.std(0)), min=f(lo), max=f(hi),
+            mask=np.asarray(mask, bool), low=low, high=high,
         )
 
     def to_json(self) -> Dict[str, Any]:
-        return {k: np.asarray(v).tolist() for k, v in dataclasses.asdict(self).items()}
+        return {k: np.asarray(v).tolist() for k, v in dataclasses.asdict(self).items() if v is not None}
 
     @classmethod
     def from_json(cls, d: Mapping[str, Any]) -> "Bounds":
-        missing = [f.name for f in dataclasses.fields(cls) if f.name not in d]
+        optional = ("low", "high")
+        missing = [f.name for f in dataclasses.fields(cls) if f.name not in d and f.name not in optional]
         if missing:
             raise KeyError(f"normalization bounds lack keys {missing}")
         return cls(**{f.name: np.asarray(d[f.name], bool if f.name == "mask" else np.float32)
-                      for f in dataclasses.fields(cls)})
+                      for f in dataclasses.fields(cls) if d.get(f.name) is not None})
 
 
 @dataclasses.dataclass(frozen=True)
@@ -117,15 +161,15 @@ def normalize(x: np.ndarray, bounds: Bounds) -> np.ndarray:
     """
     _check_dim(x, bounds)
     xp = _array_module(x)
-    scaled = 2.0 * (x - bounds.q01) / (bounds.q99 - bounds.q01 + EPS) - 1.0
+    scaled = 2.0 * (x - bounds.lo) / (bounds.hi - bounds.lo + EPS) - 1.0
     return xp.where(bounds.mask, xp.clip(scaled, -1.0, 1.0), x).astype(np.float32)
 
 
 def unnormalize(x: np.ndarray, bounds: Bounds) -> np.ndarray:
-    """Inverse of ``normalize`` (exact for values that were inside [q01, q99])."""
+    """Inverse of ``normalize`` (exact for values that were inside [low, high])."""
     _check_dim(x, bounds)
     xp = _array_module(x)
-    value = 0.5 * (xp.clip(x, -1.0, 1.0) + 1.0) * (bounds.q99 - bounds.q01 + EPS) + bounds.q01
+    value = 0.5 * (xp.clip(x, -1.0, 1.0) + 1.0) * (bounds.hi - bounds.lo + EPS) + bounds.lo
     return xp.where(bounds.mask, value, x).astype(np.float32)
 
 

@@ -1,5 +1,5 @@
 """The public entry points: ``make_dataset`` (an iterator of ``mla_jax.types.Batch``) and
-``dataset_statistics`` (q01/q99 bounds per dataset, cached).
+``dataset_statistics`` (normalization bounds per dataset, cached).
 
 Per dataset: TFDS episodes (this process's shard, shuffled from the seed) -> one
 ``tf.numpy_function`` per episode that standardizes it, finds keyframes, builds its samples
@@ -20,8 +20,8 @@ from mla_jax.data import mixtures, reader
 from mla_jax.data import standardize as std
 from mla_jax.data.config import DataConfig, DatasetConfig
 from mla_jax.data.errors import DataError
-from mla_jax.data.normalization import (Bounds, DatasetStatistics, cache_key, dataset_fingerprint, default_cache_dir,
-                                        read_cached, write_cached)
+from mla_jax.data.normalization import (STATE_MARGIN, Bounds, DatasetStatistics, cache_key, dataset_fingerprint,
+                                        default_cache_dir, read_cached, write_cached)
 from mla_jax.data.registry import get_spec
 from mla_jax.data.samples import STAGES, SampleOptions, anchors_and_actions, episode_samples, sample_keys
 from mla_jax.data.text import tokenize_instructions
@@ -46,13 +46,17 @@ def resolve_sources(ds_cfg: DatasetConfig):
 def _stats_transform(config: DataConfig, ds_cfg: DatasetConfig) -> dict:
     spec, source, anchors = resolve_sources(ds_cfg)
     return {"name": ds_cfg.name, "kind": spec.kind, "action_source": source, "anchors": anchors,
-            "rotation": config.rotation, "keyframes": dataclasses.asdict(config.keyframes)}
+            "rotation": config.rotation, "keyframes": dataclasses.asdict(config.keyframes),
+            "state_bounds": f"minmax+{STATE_MARGIN:g} over every frame"}
 
 
 def dataset_statistics(
     config: DataConfig, *, split: str = "train", recompute: bool = False
 ) -> Dict[str, DatasetStatistics]:
-    """q01/q99 (and mean/std/min/max) of the actions and states the model sees, per dataset.
+    """Normalization bounds of the actions and states the model sees, per dataset.
+
+    Actions: q01/q99 of the (transformed) action chunks' first actions. States: min/max over
+    every frame widened by ``normalization.STATE_MARGIN`` (see ``mla_jax.data.normalization``).
 
     Computed over the whole ``split`` (all processes agree) and cached as JSON under
     ``config.stats_cache_dir``, keyed by dataset path, TFDS version, transform config and the
@@ -85,17 +89,18 @@ def _compute_statistics(config, ds_cfg, builder, split, key) -> DatasetStatistic
     episodes = 0
     for raw in reader.numpy_episodes(ds):
         ep = std.standardize(raw, ds_cfg.name, spec)
-        anchor_idx, actions, mask, _ = anchors_and_actions(ep, opts)
+        _, actions, mask, _ = anchors_and_actions(ep, opts)
         acts.append(actions[:, 0][mask[:, 0]])
         if ep.state is not None:
-            states.append(ep.state[anchor_idx])
+            # Every frame, not only the anchors: the closed-loop policy is queried at every step.
+            states.append(ep.state)
         episodes += 1
     if not acts or sum(len(a) for a in acts) == 0:
         raise DataError(f"no actions in split {split!r} to compute statistics from", dataset=ds_cfg.name)
     actions = np.concatenate(acts)
     return DatasetStatistics(
         action=Bounds.from_samples(actions),
-        state=Bounds.from_samples(np.concatenate(states)) if states else None,
+        state=Bounds.from_samples(np.concatenate(states), rule="minmax", margin=STATE_MARGIN) if states else None,
         num_transitions=int(actions.shape[0]), num_episodes=episodes, cache_key=key,
     )
 

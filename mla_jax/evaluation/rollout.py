@@ -76,7 +76,7 @@ def rig_to_model_observation(
 
     Mirrors the data pipeline's treatment of the rig's RLDS steps: image / 255 resized to the
     model's size (intrinsics rescaled with it), the 1024-point cloud reduced by FPS to the
-    model's ``num_points``, state normalized by the dataset's q01/q99 bounds (gripper kept),
+    model's ``num_points``, state normalized by the dataset's state bounds (gripper kept),
     tactile in newtons as stored. text_tokens: i32[B, L], text_mask: bool[B, L].
     ``inputs``: the modalities the policy was trained on (its training config's ``inputs``;
     None: all of ``config.modalities``); the others are zeroed and masked exactly as in
