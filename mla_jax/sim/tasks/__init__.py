@@ -13,6 +13,15 @@ in [0, 1]. Its scripted expert is ``mla_jax.sim.experts.make_expert(env)``.
   touches the bottom, release it standing.
 * ``bimanual_lift`` (two arms): lift a long 1.5 kg box by its end handles and keep it level
   (one hand cannot: the box pivots about its far end).
+
+Each task sets its main ``camera`` (a ``CameraSpec``, 64 x 64) by one rule: the camera looks
+down at 45 degrees from 1.3 m away at a point 0.1 m over the table, from the side at azimuth
+60 degrees (30 for ``bimanual_lift``, whose two arms would otherwise hide each other), and its
+aim point and field of view are the tightest that keep, 3 pixels inside the image, every
+object over 4096 random initial conditions and 10 expert episodes and the gripper whenever it is
+below 0.3 m. A side view keeps a held object visible between the fingers, which a view from
+the front (+x, along the fingers' closing axis) hides behind the front finger. The gripper
+at home (0.5 m up) is above the image.
 """
 from __future__ import annotations
 

@@ -38,7 +38,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mla_jax.sim.scene import GeomSpec, ObjectSpec
+from mla_jax.sim.scene import CameraSpec, GeomSpec, ObjectSpec
 from mla_jax.sim.task_api import TaskInit
 from mla_jax.sim.tasks import _common
 
@@ -60,11 +60,17 @@ BOX_Y = (-0.03, 0.03)
 MAX_YAW = 0.3  # heading of the box's long axis away from world y
 
 
+# Main camera (see ``mla_jax.sim.tasks``): elevation 45 deg, azimuth 30 deg, 1.3 m from a point 0.1 m
+# over the table, fitted so the objects and the low gripper fill the 64 x 64 image.
+CAMERA = CameraSpec("front", pos=(1.286, 0.45, 1.019), lookat=(0.49, -0.01, 0.1), fovy=25.1)
+
+
 class BimanualLift:
     name = "bimanual_lift"
     num_arms = 2
     instruction = "lift the long box with both hands and keep it level"
     episode_length = 40
+    camera = CAMERA
 
     def __init__(self):
         wood = (0.62, 0.45, 0.25, 1)

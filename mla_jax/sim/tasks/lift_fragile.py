@@ -12,7 +12,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from mla_jax.sim.scene import GeomSpec, ObjectSpec
+from mla_jax.sim.scene import CameraSpec, GeomSpec, ObjectSpec
 from mla_jax.sim.task_api import TaskInit
 from mla_jax.sim.tasks import _common
 
@@ -24,11 +24,17 @@ OBJECT_Y = (-0.15, 0.15)
 MAX_YAW = 0.5
 
 
+# Main camera (see ``mla_jax.sim.tasks``): elevation 45 deg, azimuth 60 deg, 1.3 m from a point 0.1 m
+# over the table, fitted so the objects and the low gripper fill the 64 x 64 image.
+CAMERA = CameraSpec("front", pos=(0.95, 0.791, 1.019), lookat=(0.49, -0.005, 0.1), fovy=20.8)
+
+
 class LiftFragile:
     name = "lift_fragile"
     num_arms = 1
     instruction = "gently lift the fragile box"
     episode_length = 80
+    camera = CAMERA
 
     def __init__(self):
         self.objects = (

@@ -40,6 +40,7 @@ import math
 import jax
 import jax.numpy as jnp
 
+from mla_jax.sim.scene import CameraSpec
 from mla_jax.sim.task_api import TaskInit
 from mla_jax.sim.tasks import _common
 
@@ -122,11 +123,17 @@ def objects_xml() -> str:
     )
 
 
+# Main camera (see ``mla_jax.sim.tasks``): elevation 45 deg, azimuth 60 deg, 1.3 m from a point 0.1 m
+# over the table, fitted so the objects and the low gripper fill the 64 x 64 image.
+CAMERA = CameraSpec("front", pos=(0.94, 0.841, 1.019), lookat=(0.48, 0.045, 0.1), fovy=23.2)
+
+
 class PlaceDishRack:
     name = "place_dish_rack"
     num_arms = 1
     instruction = "put the plate upright in the dish rack"
     episode_length = 90
+    camera = CAMERA
 
     def __init__(self):
         self.objects = objects_xml()

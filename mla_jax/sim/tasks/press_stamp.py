@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mla_jax.sim.scene import GeomSpec, ObjectSpec
+from mla_jax.sim.scene import CameraSpec, GeomSpec, ObjectSpec
 from mla_jax.sim.task_api import TaskInit
 from mla_jax.sim.tasks import _common
 
@@ -33,11 +33,17 @@ SIDE_Y = (0.06, 0.15)  # |y| of either object
 MAX_YAW = 0.4
 
 
+# Main camera (see ``mla_jax.sim.tasks``): elevation 45 deg, azimuth 60 deg, 1.3 m from a point 0.1 m
+# over the table, fitted so the objects and the low gripper fill the 64 x 64 image.
+CAMERA = CameraSpec("front", pos=(0.955, 0.816, 1.019), lookat=(0.495, 0.02, 0.1), fovy=22.6)
+
+
 class PressStamp:
     name = "press_stamp"
     num_arms = 1
     instruction = "press the stamp onto the paper"
     episode_length = 110
+    camera = CAMERA
 
     def __init__(self):
         base_z = STAMP_BASE_HALF[2]

@@ -63,6 +63,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mla_jax.sim.scene import CameraSpec
 from mla_jax.sim.task_api import TaskInit
 from mla_jax.sim.tasks import _common
 
@@ -148,11 +149,17 @@ def _fragment() -> str:
     </body>"""
 
 
+# Main camera (see ``mla_jax.sim.tasks``): elevation 45 deg, azimuth 60 deg, 1.3 m from a point 0.1 m
+# over the table, fitted so the objects and the low gripper fill the 64 x 64 image.
+CAMERA = CameraSpec("front", pos=(0.995, 0.796, 1.019), lookat=(0.535, 0, 0.1), fovy=24.5)
+
+
 class WipeBoard:
     name = "wipe_board"
     num_arms = 1
     instruction = "wipe the marked cells off the board with the eraser"
     episode_length = 90  # the expert is done by step 75 (100 keys), first success by step 68
+    camera = CAMERA
 
     def __init__(self):
         self.objects = _fragment()
