@@ -107,6 +107,78 @@ def test_statistics_are_cached_and_match_keyframe_deltas(rig_dir, tmp_path):
     assert dataset_statistics(cfg)["mla_rig_push"].cache_key == stats.cache_key
 
 
+def test_statistics_recomputed_when_dataset_regenerated_at_same_path(tmp_path):
+    """The cache is keyed on the dataset files too: new demos at the same path get new statistics."""
+    from mla_jax.data.normalization import dataset_fingerprint
+    from mla_jax.sim.rlds_writer import write_rlds_dataset
+
+    root = tmp_path / "data"
+    path = synthetic.write_rig_dataset(root, "regen", num_episodes=2, image_size=IMG, num_points=PTS,
+                                       num_frames=FRAMES)
+    cfg = _config(path, tmp_path, name="mla_rig_regen")
+    first = dataset_statistics(cfg)["mla_rig_regen"]
+    assert first.num_episodes == 2 and dataset_statistics(cfg)["mla_rig_regen"].cache_key == first.cache_key
+    # Regenerate at the same path with other episodes (faster, more of them): same path, version, transform.
+    eps = [synthetic.episode(FRAMES, image_size=IMG, num_points=PTS, seed=10 + i, instruction="regen")
+           for i in range(3)]
+    for ep in eps:
+        ep["observation"]["state"][:, 0] *= 3.0
+        ep["action"][:, 0] *= 3.0
+    assert write_rlds_dataset(eps, root, "mla_rig_regen", image_hw=(IMG, IMG), num_points=PTS, overwrite=True) == path
+    second = dataset_statistics(cfg)["mla_rig_regen"]
+    assert second.cache_key != first.cache_key and second.num_episodes == 3
+    assert not np.allclose(second.action.q99, first.action.q99)
+    assert len(list((tmp_path / "stats").glob("mla_rig_regen_*.json"))) == 2
+    # The fingerprint sees a shard rewritten in place with the same size (only its mtime moves).
+    fp = dataset_fingerprint(path)
+    shard = sorted(path.glob("*.tfrecord*"))[0]
+    st = shard.stat()
+    import os
+    os.utime(shard, ns=(st.st_atime_ns, st.st_mtime_ns + 1_000_000_000))
+    assert dataset_fingerprint(path) != fp
+    assert dataset_fingerprint(tmp_path / "missing") == ""
+
+
+def test_state_bounds_hold_every_frame_inside_and_match_the_evaluator(rig_dir, tmp_path):
+    """State bounds: min/max over every frame + margin; samples and rig_to_model_observation agree."""
+    import jax.numpy as jnp
+
+    from mla_jax.data.normalization import MIN_RANGE, STATE_MARGIN, normalize
+    from mla_jax.evaluation.rollout import rig_to_model_observation
+    from mla_jax.model.config import mla_config
+    from mla_jax.sim.env import RigObservation
+
+    stats = dataset_statistics(_config(rig_dir, tmp_path))["mla_rig_push"]
+    sb = stats.state
+    states = np.concatenate([synthetic.episode(FRAMES, image_size=IMG, num_points=PTS, seed=s)["observation"]["state"]
+                             for s in range(4)])
+    np.testing.assert_allclose(sb.min, states.min(0), atol=1e-6)  # every frame, not only the anchors
+    varies = sb.max - sb.min > 1e-6
+    wide = varies & ((1 + 2 * STATE_MARGIN) * (sb.max - sb.min) >= MIN_RANGE)  # narrower ones get MIN_RANGE
+    np.testing.assert_allclose(sb.low[wide], (sb.min - STATE_MARGIN * (sb.max - sb.min))[wide], atol=1e-6)
+    n = normalize(states, sb)
+    np.testing.assert_allclose(n[:, ~varies & sb.mask], 0.0, atol=1e-6)  # constant dims map to 0
+    assert np.abs(n[:, sb.mask]).max() < 0.84  # the extremes (first frames included) sit at +-0.83
+    # The training samples' states and the evaluator's use the same rule.
+    for b in _batches(_config(rig_dir, tmp_path), stage="sft"):
+        got = b.observation.state[:, sb.mask]
+        assert np.abs(got).max() < 0.84
+        # each sample's state is one of the frames normalized by the same bounds
+        assert all(np.abs(n[:, sb.mask] - row).max(1).min() < 1e-5 for row in got)
+    cfg = mla_config("tiny")
+    rig = RigObservation(
+        image=jnp.zeros((len(states), 64, 64, 3), jnp.uint8), wrist_image=jnp.zeros((len(states), 64, 64, 3), jnp.uint8),
+        depth=jnp.zeros((len(states), 64, 64)), point_cloud=jnp.zeros((len(states), cfg.num_points, 3)),
+        num_valid_points=jnp.zeros((len(states),), jnp.int32), tactile=jnp.zeros((len(states), 1, 12)),
+        state=jnp.asarray(states), joint_pos=jnp.zeros((len(states), 9)), joint_vel=jnp.zeros((len(states), 9)),
+        object_pose=jnp.zeros((len(states), 0)),
+        fingertip_pos=jnp.zeros((len(states), 1, 3)), intrinsics=jnp.broadcast_to(jnp.eye(3), (len(states), 3, 3)),
+        extrinsics=jnp.broadcast_to(jnp.eye(4), (len(states), 4, 4)))
+    tokens = jnp.zeros((len(states), cfg.max_text_len), jnp.int32)
+    obs = rig_to_model_observation(rig, tokens, jnp.ones_like(tokens, bool), cfg, sb)
+    np.testing.assert_allclose(np.asarray(obs.state), n, atol=1e-6)
+
+
 def test_same_seed_same_batches(rig_dir, tmp_path):
     cfg = _config(rig_dir, tmp_path, shuffle_buffer=16, episode_shuffle_buffer=4)
     kw = dict(shuffle=True, repeat=True, limit=4, stage="sft")

@@ -1,5 +1,5 @@
 """The public entry points: ``make_dataset`` (an iterator of ``mla_jax.types.Batch``) and
-``dataset_statistics`` (q01/q99 bounds per dataset, cached).
+``dataset_statistics`` (normalization bounds per dataset, cached).
 
 Per dataset: TFDS episodes (this process's shard, shuffled from the seed) -> one
 ``tf.numpy_function`` per episode that standardizes it, finds keyframes, builds its samples
@@ -20,8 +20,8 @@ from mla_jax.data import mixtures, reader
 from mla_jax.data import standardize as std
 from mla_jax.data.config import DataConfig, DatasetConfig
 from mla_jax.data.errors import DataError
-from mla_jax.data.normalization import (Bounds, DatasetStatistics, cache_key, default_cache_dir, read_cached,
-                                        write_cached)
+from mla_jax.data.normalization import (MIN_RANGE, STATE_MARGIN, Bounds, DatasetStatistics, cache_key, dataset_fingerprint,
+                                        default_cache_dir, read_cached, write_cached)
 from mla_jax.data.registry import get_spec
 from mla_jax.data.samples import STAGES, SampleOptions, anchors_and_actions, episode_samples, sample_keys
 from mla_jax.data.text import tokenize_instructions
@@ -47,6 +47,7 @@ def _stats_transform(config: DataConfig, ds_cfg: DatasetConfig) -> dict:
     spec, source, anchors = resolve_sources(ds_cfg)
     return {"name": ds_cfg.name, "kind": spec.kind, "action_source": source, "anchors": anchors,
             "rotation": config.rotation, "keyframes": dataclasses.asdict(config.keyframes),
+            "state_bounds": f"minmax+{STATE_MARGIN:g} over every frame", "min_range": MIN_RANGE,
             "privileged_state": bool(config.privileged_state)}
 
 
@@ -58,17 +59,23 @@ def _standardize(raw, name, spec, privileged: bool):
 def dataset_statistics(
     config: DataConfig, *, split: str = "train", recompute: bool = False
 ) -> Dict[str, DatasetStatistics]:
-    """q01/q99 (and mean/std/min/max) of the actions and states the model sees, per dataset.
+    """Normalization bounds of the actions and states the model sees, per dataset.
+
+    Actions: q01/q99 of the (transformed) action chunks' first actions. States: min/max over
+    every frame widened by ``normalization.STATE_MARGIN`` (see ``mla_jax.data.normalization``).
 
     Computed over the whole ``split`` (all processes agree) and cached as JSON under
-    ``config.stats_cache_dir``, keyed by dataset path, TFDS version and transform config.
+    ``config.stats_cache_dir``, keyed by dataset path, TFDS version, transform config and the
+    dataset files' fingerprint (``normalization.dataset_fingerprint``: a dataset regenerated at
+    the same path is recomputed).
     """
     reader.quiet_tensorflow()
     cache_dir = pathlib.Path(config.stats_cache_dir) if config.stats_cache_dir else default_cache_dir()
     out = {}
     for ds_cfg in config.datasets:
         builder = reader.open_builder(ds_cfg.path, ds_cfg.name)
-        key = cache_key(ds_cfg.path, str(builder.info.version), {"split": split, **_stats_transform(config, ds_cfg)})
+        key = cache_key(ds_cfg.path, str(builder.info.version), {"split": split, **_stats_transform(config, ds_cfg)},
+                        fingerprint=dataset_fingerprint(ds_cfg.path))
         cached = None if recompute else read_cached(cache_dir, ds_cfg.name, key)
         if cached is None:
             cached = _compute_statistics(config, ds_cfg, builder, split, key)
@@ -88,17 +95,18 @@ def _compute_statistics(config, ds_cfg, builder, split, key) -> DatasetStatistic
     episodes = 0
     for raw in reader.numpy_episodes(ds):
         ep = _standardize(raw, ds_cfg.name, spec, config.privileged_state)
-        anchor_idx, actions, mask, _ = anchors_and_actions(ep, opts)
+        _, actions, mask, _ = anchors_and_actions(ep, opts)
         acts.append(actions[:, 0][mask[:, 0]])
         if ep.state is not None:
-            states.append(ep.state[anchor_idx])
+            # Every frame, not only the anchors: the closed-loop policy is queried at every step.
+            states.append(ep.state)
         episodes += 1
     if not acts or sum(len(a) for a in acts) == 0:
         raise DataError(f"no actions in split {split!r} to compute statistics from", dataset=ds_cfg.name)
     actions = np.concatenate(acts)
     return DatasetStatistics(
         action=Bounds.from_samples(actions),
-        state=Bounds.from_samples(np.concatenate(states)) if states else None,
+        state=Bounds.from_samples(np.concatenate(states), rule="minmax", margin=STATE_MARGIN) if states else None,
         num_transitions=int(actions.shape[0]), num_episodes=episodes, cache_key=key,
     )
 

@@ -190,7 +190,9 @@ class RigEnv:
         cam = scene.main_camera
         if render:
             rgb, depth, points, geom_id = camera_lib.render(m, d, cam, scene.camera_ids[0])
-            cloud, n_valid = camera_lib.point_cloud(points, geom_id, self.num_points, self.workspace)
+            cloud, n_valid = camera_lib.camera_point_cloud(
+                m, d, cam, scene.camera_ids[0], self.num_points, self.workspace, points, geom_id
+            )
         else:
             rgb = jnp.zeros((cam.height, cam.width, 3), jnp.float32)
             depth = jnp.zeros((cam.height, cam.width), jnp.float32)
