@@ -11,7 +11,9 @@ from mla_jax.sim.rlds_writer import episode_to_example, observation_layout, rlds
 from mla_jax.tokenizers import TextTokenizer
 
 FRAMES, IMG, PTS = 16, 16, 64
-ANCHORS = {0: 5, 5: 10, 10: 15}  # synthetic episodes: stop at 5, close command at 10, last 15
+# synthetic episodes: stop at 5, close command at 10, the pads feel the grip at 11, last 15; the rig
+# datasets' default 'rig' rule keeps the contact keyframe 11 (min_gap merges 10 into it)
+ANCHORS = {0: 5, 5: 11, 11: 15}
 TOKENIZER = TextTokenizer.byte_level()
 BRIDGE = SHARED / "data" / "bridge_dataset" / "1.0.0"
 
@@ -72,7 +74,7 @@ def test_post_batches_align_targets_with_next_keyframe(rig_dir, tmp_path):
             assert t in ANCHORS, f"anchor frame {t} is not 0 or a keyframe"
             assert c_next == synthetic.frame_color(ANCHORS[t], seed), "future image is not the next keyframe"
             seen.add((t, seed))
-            # gripper target: open until the close command at keyframe 10
+            # gripper target: open until the close command (keyframe 11 has it)
             assert b.actions[i, 0, 6] == (1.0 if ANCHORS[t] == 5 else 0.0)
             # the chunk's second action exists unless the first already reaches the last keyframe
             assert b.action_mask[i, 1] == (ANCHORS[t] != 15)
@@ -97,7 +99,8 @@ def test_statistics_are_cached_and_match_keyframe_deltas(rig_dir, tmp_path):
     stats = dataset_statistics(cfg)["mla_rig_push"]
     files = list((tmp_path / "stats").glob("mla_rig_push_*.json"))
     assert len(files) == 1 and stats.num_episodes == 4 and stats.num_transitions == 12
-    # x deltas between keyframes: 5 moving frames of 0.01 * speed(seed), speeds 1, 1.25, 1.5, 1.75
+    # x deltas between keyframes (4 full moving frames of 0.01 * speed(seed), speeds 1, 1.25, 1.5, 1.75,
+    # and a short arrival step)
     xs = []
     for seed in range(4):
         state = synthetic.episode(FRAMES, image_size=IMG, num_points=PTS, seed=seed)["observation"]["state"]

@@ -11,29 +11,95 @@ import dataclasses
 from typing import Optional, Tuple
 
 
+KEYFRAME_MODES = ("peract", "rig", "dense")
+
+
 @dataclasses.dataclass(frozen=True)
 class KeyframeConfig:
     """The keyframe rule (see ``keyframes.discover_keyframes``).
 
-    mode: 'peract' (gripper change, last frame, joints stopped) or 'dense' (every frame, the
-      'adjacent frames' ablation).
+    mode: 'peract' (gripper change, last frame, joints stopped), 'rig' (gripper command change,
+      hand at rest after moving, contact force crossings, last frame; for demonstrations whose
+      joint velocities never look stopped, such as our rig's servoed experts) or 'dense' (every
+      frame, the 'adjacent frames' ablation). None: each dataset's registry default
+      (``DatasetSpec.default_keyframe_mode``: 'rig' for ``mla_rig_*``, else 'peract');
+      ``discover_keyframes`` called with None uses 'peract'.
+    min_gap: keyframes closer than this many frames are merged (the earlier is dropped).
+
+    'peract' only:
     stopping_delta: |qvel| tolerance (rad/s) under which all joints count as stopped.
     stop_buffer: frames to wait after a stop before another stop can be a keyframe.
-    min_gap: keyframes closer than this many frames are merged (the earlier is dropped).
     gripper_threshold: the gripper signal is binarized at this value before change detection.
+
+    'rig' only (speeds are per frame, from consecutive states' xyz and wrapped rpy):
+    rest_speed / rest_rot_speed: the hand is at rest when it moved less than this (m, rad per frame);
+    move_speed / move_rot_speed: it is moving when it moved more (either); a keyframe is the first
+      rest frame after a moving one (per arm).
+    slowdown: also a keyframe when a moving hand's motion (in units of the moving thresholds)
+      drops below this fraction of the frame before's: waypoints passed without stopping
+      (None: only full rests).
+    gripper_delta: a gripper command change larger than this starts or continues a change; the
+      frame where a change starts and, after a ramp of changes, the first frame without one are
+      keyframes.
+    contact_force: newtons of tactile normal force (max over an arm's pads) at which contact
+      begins; it ends below ``contact_release * contact_force``; both crossings are keyframes
+      (None: no contact events).
+    shear_force: the same for the pads' shear magnitude (pushing or dragging a held object;
+      None: no shear events).
+    contact_frames: a crossing counts when the force stays beyond the threshold this many
+      frames (the first of them is the keyframe; fewer at the episode's end).
     """
 
-    mode: str = "peract"
+    mode: Optional[str] = None
     stopping_delta: float = 0.1
     stop_buffer: int = 4
     min_gap: int = 2
     gripper_threshold: float = 0.5
+    rest_speed: float = 0.005
+    rest_rot_speed: float = 0.02
+    move_speed: float = 0.008
+    move_rot_speed: float = 0.04
+    slowdown: Optional[float] = 0.5
+    gripper_delta: float = 1e-3
+    contact_force: Optional[float] = 1.0
+    contact_release: float = 0.5
+    shear_force: Optional[float] = 3.0
+    contact_frames: int = 2
 
     def __post_init__(self):
-        if self.mode not in ("peract", "dense"):
-            raise ValueError(f"KeyframeConfig.mode must be 'peract' or 'dense', got {self.mode!r}")
+        if self.mode is not None and self.mode not in KEYFRAME_MODES:
+            raise ValueError(f"KeyframeConfig.mode must be one of {KEYFRAME_MODES} or None, got {self.mode!r}")
         if self.min_gap < 1 or self.stop_buffer < 0:
             raise ValueError(f"KeyframeConfig: min_gap >= 1 and stop_buffer >= 0 required, got {self}")
+        if not (0 <= self.rest_speed <= self.move_speed and 0 <= self.rest_rot_speed <= self.move_rot_speed):
+            raise ValueError(f"KeyframeConfig: 0 <= rest_speed <= move_speed and 0 <= rest_rot_speed <= "
+                             f"move_rot_speed required, got {self}")
+        if self.contact_frames < 1:
+            raise ValueError(f"KeyframeConfig.contact_frames must be >= 1, got {self.contact_frames}")
+        if not 0 < self.contact_release <= 1:
+            raise ValueError(f"KeyframeConfig.contact_release must be in (0, 1], got {self.contact_release}")
+
+    def resolved(self, default_mode: str) -> "KeyframeConfig":
+        """This rule with ``mode`` None replaced by ``default_mode`` (a dataset's default)."""
+        return self if self.mode is not None else dataclasses.replace(self, mode=default_mode)
+
+    def cache_dict(self) -> dict:
+        """The fields the (resolved) rule reads, for cache keys: a 'peract' rule keys as it did
+        before the 'rig' fields existed, so its cached statistics stay valid."""
+        fields = {"mode": self.mode, "min_gap": self.min_gap}
+        if self.mode in (None, "peract"):
+            fields.update(stopping_delta=self.stopping_delta, stop_buffer=self.stop_buffer,
+                          gripper_threshold=self.gripper_threshold)
+        elif self.mode == "rig":
+            fields.update({k: getattr(self, k) for k in _RIG_FIELDS})
+        if self.mode in (None, "peract", "dense"):  # the order of the original asdict()
+            fields = {k: fields.get(k, getattr(self, k)) for k in _PERACT_FIELDS}
+        return fields
+
+
+_PERACT_FIELDS = ("mode", "stopping_delta", "stop_buffer", "min_gap", "gripper_threshold")
+_RIG_FIELDS = ("rest_speed", "rest_rot_speed", "move_speed", "move_rot_speed", "slowdown", "gripper_delta", "contact_force",
+               "contact_release", "shear_force", "contact_frames")
 
 
 @dataclasses.dataclass(frozen=True)

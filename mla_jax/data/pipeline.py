@@ -43,10 +43,16 @@ def resolve_sources(ds_cfg: DatasetConfig):
     return spec, source, anchors
 
 
+def resolve_keyframes(config: DataConfig, ds_cfg: DatasetConfig):
+    """The keyframe rule of one dataset: ``config.keyframes`` with mode None replaced by the
+    registry's ``default_keyframe_mode`` ('rig' for the rig's datasets)."""
+    return config.keyframes.resolved(get_spec(ds_cfg.name).default_keyframe_mode)
+
+
 def _stats_transform(config: DataConfig, ds_cfg: DatasetConfig) -> dict:
     spec, source, anchors = resolve_sources(ds_cfg)
     return {"name": ds_cfg.name, "kind": spec.kind, "action_source": source, "anchors": anchors,
-            "rotation": config.rotation, "keyframes": dataclasses.asdict(config.keyframes),
+            "rotation": config.rotation, "keyframes": resolve_keyframes(config, ds_cfg).cache_dict(),
             "privileged_state": bool(config.privileged_state)}
 
 
@@ -81,7 +87,8 @@ def _compute_statistics(config, ds_cfg, builder, split, key) -> DatasetStatistic
     spec, source, anchors = resolve_sources(ds_cfg)
     _check_split(builder, split, ds_cfg.name)
     opts = SampleOptions(stage="pretrain", image_size=1, num_points=1, num_arms=2, action_horizon=1,
-                         action_source=source, anchors=anchors, rotation=config.rotation, keyframes=config.keyframes)
+                         action_source=source, anchors=anchors, rotation=config.rotation,
+                         keyframes=resolve_keyframes(config, ds_cfg))
     ds = reader.episode_dataset(builder, split, keys=std.step_keys(spec), seed=0, shuffle=False)
     acts: List[np.ndarray] = []
     states: List[np.ndarray] = []
@@ -174,8 +181,8 @@ def make_dataset(
         opts = SampleOptions(
             stage=stage, image_size=image_size, num_points=num_points, num_arms=num_arms,
             action_horizon=action_horizon, action_source=source, anchors=anchors, rotation=config.rotation,
-            keyframes=config.keyframes, point_cloud=config.point_cloud, foreground=config.foreground,
-            state_dim=state_dim)
+            keyframes=resolve_keyframes(config, ds_cfg), point_cloud=config.point_cloud,
+            foreground=config.foreground, state_dim=state_dim)
         episodes = reader.episode_dataset(
             builder, reader.shard_split(split, process_index, process_count), keys=std.step_keys(spec),
             seed=seed + 7919 * i, shuffle=shuffle, episode_shuffle_buffer=config.episode_shuffle_buffer,

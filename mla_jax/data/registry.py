@@ -30,6 +30,9 @@ class DatasetSpec:
     action_keys: keys under ``steps/action`` concatenated in order (() : ``action`` is a tensor).
     language_key: the step-level instruction key ('observation/...' when it is an observation key).
     default_action_source: 'keyframe' for keyframe datasets, 'recorded' for dense teleop data.
+    default_keyframe_mode: the keyframe rule used when ``KeyframeConfig.mode`` is None: 'rig' for
+      our rig (its joint velocities never look stopped; see ``mla_jax.data.keyframes``),
+      'peract' for the rest.
     """
 
     name: str
@@ -46,6 +49,7 @@ class DatasetSpec:
     control_hz: Optional[float] = None
     num_arms: int = 1
     default_action_source: str = "recorded"
+    default_keyframe_mode: str = "peract"
     verified: bool = False
     notes: str = ""
 
@@ -58,6 +62,7 @@ RIG_SPEC = DatasetSpec(
     depth_key="depth",
     state_keys=("state",),
     default_action_source="keyframe",
+    default_keyframe_mode="rig",
     verified=True,
     notes="Our MJX rig; schema in mla_jax.sim.rlds_writer. num_arms read from episode_metadata.",
 )

@@ -53,7 +53,7 @@ def anchors_and_actions(ep: Episode, opts: SampleOptions):
 
     Returns (anchors i64[S], actions f32[S, H, A*7], mask bool[S, H], next_kf i64[S] (-1: none)).
     """
-    keyframes = discover_keyframes(ep.gripper, ep.joint_vel, opts.keyframes)
+    keyframes = discover_keyframes(ep.gripper, ep.joint_vel, opts.keyframes, state=ep.state, tactile=ep.tactile)
     t = ep.length
     if opts.anchors == "keyframes":
         anchors = np.concatenate([[0], keyframes[:-1]]).astype(np.int64)

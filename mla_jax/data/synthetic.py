@@ -4,9 +4,14 @@ Used by the tests and the benchmark where no recorded rig dataset is at hand. Ea
 is a scripted trajectory over a table (z = 0) with a box (top at ``BOX_HEIGHT``), seen by a
 camera ``CAMERA_HEIGHT`` above the table looking straight down:
 
-* frames [0, stop[0]): the arm moves (joint velocity 0.5 rad/s, xyz advancing each frame);
-* frames [stop[0], stop[1]): the arm rests (joint velocity 0) -> a 'stopped' keyframe;
-* at ``grip_frame`` the gripper command drops from 1 to 0 -> a 'gripper change' keyframe;
+* frames [0, stop[0]): the arm moves (joint velocity 0.5 rad/s, xyz advancing each frame; the
+  step into ``stop[0]`` is a short one, as the rig's servoed experts arrive at a waypoint);
+* frames [stop[0], stop[1]): the arm rests (joint velocity 0) -> a 'stopped' keyframe (both
+  the 'peract' rule, from the joint velocities, and the 'rig' rule, from the state);
+* the action of frame ``grip_frame - 1`` commands the gripper from 1 to 0 -> a 'gripper change'
+  keyframe; from ``grip_frame`` on the state's gripper is closed and the pads read a steady
+  grip force (``GRIP_FORCE``; before that, sensor noise only): a 'rig' contact keyframe at
+  ``grip_frame``, which the 'rig' rule keeps instead of ``grip_frame - 1`` (min_gap 2);
 * the last frame -> a keyframe.
 
 Frame t's image is one flat colour, ``frame_color(t, seed)``, so a target image tells which
@@ -25,6 +30,9 @@ CAMERA_HEIGHT = 1.0
 BOX_HEIGHT = 0.1
 BOX_HALF = 0.1  # metres, box footprint centred under the camera
 FOCAL_PER_PIXEL = 2.5  # focal length in pixels per image pixel (f = 2.5 * image size)
+GRIP_FORCE = 3.0  # newtons on each pad once the gripper has closed
+TACTILE_NOISE = 0.05  # newtons of sensor noise
+ARRIVAL_STEP = 0.2  # the step into a stop, as a fraction of a full step
 
 
 def camera(image_size: int):
@@ -80,15 +88,18 @@ def episode(
     for i in range(num_frames):
         grip = 1.0 if i < grip_frame else 0.0
         step = moving[i] and i + 1 < num_frames
-        d_xyz = speed * np.array([0.01, 0.0, -0.005]) if step else np.zeros(3)
-        d_rpy = speed * np.array([0.01, 0.0, 0.02]) if step else np.zeros(3)
+        scale = speed * (ARRIVAL_STEP if i + 1 == stop[0] else 1.0)
+        d_xyz = scale * np.array([0.01, 0.0, -0.005]) if step else np.zeros(3)
+        d_rpy = scale * np.array([0.01, 0.0, 0.02]) if step else np.zeros(3)
         next_grip = 1.0 if i + 1 < grip_frame else 0.0
         qvel = np.zeros((num_arms, 9))
         qvel[:, :7] = 0.5 if moving[i] else 0.0
         obs["image"].append(np.full((image_size, image_size, 3), frame_color(i, seed), np.uint8))
         obs["depth"].append(depth)
         obs["point_cloud"].append(cloud + 0.001 * i)
-        obs["tactile"].append(rng.normal(size=(num_arms, 12)) * (1 - grip))
+        tactile = rng.normal(size=(num_arms, 12)) * TACTILE_NOISE
+        tactile[:, [0, 6]] += GRIP_FORCE * (1 - grip)  # the pads' normal forces (mla_jax.types layout)
+        obs["tactile"].append(tactile)
         obs["state"].append(np.concatenate([xyz, rpy, np.full((num_arms, 1), grip)], 1).reshape(-1))
         obs["joint_pos"].append(rng.normal(size=(num_arms * 9,)))
         obs["joint_vel"].append(qvel.reshape(-1))

@@ -13,6 +13,7 @@ from mla_jax.sim.experts.base import (  # noqa: F401  (the package's public API)
     ExpertState,
     ExpertTrajectory,
     advance,
+    expert_episodes,
     initial_expert_state,
     make_expert_rollout,
     move_action,

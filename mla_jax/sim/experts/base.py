@@ -122,17 +122,22 @@ class ExpertTrajectory:
     tactile: jax.Array  # f32[B, T, A, 12] noise-free tactile after each step
 
 
-def make_expert_rollout(env: RigEnv, expert: Expert, num_steps: int, *, observe: bool = True):
+def make_expert_rollout(env: RigEnv, expert: Expert, num_steps: int, *, observe: bool = True,
+                        render: bool = True):
     """A jitted ``keys f32[B] -> (final SimState, ExpertTrajectory)`` running the expert.
 
-    Observations (if ``observe``) are rendered before each step, so ``observation[t]`` is
-    what the robot saw when ``action[t]`` was applied. One ``scan`` over control steps of a
+    Observations (if ``observe``) are taken before each step, so ``observation[t]`` is
+    what the robot saw when ``action[t]`` was applied and ``phase[t]`` the phase that chose it.
+    ``render=False`` skips the cameras (``RigEnv.observe(render=False)``: image, depth and
+    point cloud are zeros) and keeps the proprioceptive and tactile fields: a cheap way to
+    record the per-step state, tactile, action and phase of demonstrations (e.g. to check a
+    keyframe rule against the expert's phase changes). One ``scan`` over control steps of a
     ``vmap`` over environments.
     """
 
     def one(carry, _):
         sim, es = carry
-        obs = env.observe(sim) if observe else None
+        obs = env.observe(sim, render=render) if observe else None
         action, es_next = expert.act(es, sim)
         action = jnp.concatenate(
             [control.clip_action(action[7 * i : 7 * i + 7]) for i in range(env.num_arms)]
@@ -161,3 +166,41 @@ def make_expert_rollout(env: RigEnv, expert: Expert, num_steps: int, *, observe:
         )
 
     return run
+
+
+def expert_episodes(traj: ExpertTrajectory, done_phase: int, *, successful_only: bool = True) -> list:
+    """Host-side numpy episodes of a batched ``ExpertTrajectory`` recorded with observations
+    (``make_expert_rollout(..., observe=True)``, rendered or not), cut as ``make_demos`` cuts
+    demonstrations: at the first step in the ``done`` phase (kept) or at the horizon.
+
+    Each episode is a dict of arrays with a leading T axis in the RLDS step convention (frame
+    t's observation was taken before action t): ``state`` f32[T, A*7], ``tactile`` f32[T, A, 12],
+    ``joint_vel`` f32[T, A*7] (the arm joints, as ``standardize_rig`` keeps them), ``action``
+    f32[T, A*7], ``phase`` i32[T] (the phase that chose action t), ``success`` bool. With
+    ``successful_only`` (the default) episodes that did not reach ``done`` with success are left out.
+    """
+    import numpy as np
+
+    if traj.observation is None:
+        raise ValueError("expert_episodes needs a trajectory recorded with observe=True")
+    phase = np.asarray(traj.phase)
+    success = np.asarray(traj.success)
+    state = np.asarray(traj.observation.state)
+    tactile = np.asarray(traj.observation.tactile)
+    joint_vel = np.asarray(traj.observation.joint_vel)
+    action = np.asarray(traj.action)
+    b, t = phase.shape
+    arms = state.shape[-1] // 7
+    out = []
+    for i in range(b):
+        reached = np.nonzero(phase[i] == done_phase)[0]
+        end = int(reached[0]) + 1 if reached.size else t
+        ok = bool(reached.size and success[i, end - 1])
+        if successful_only and not ok:
+            continue
+        out.append({
+            "state": state[i, :end], "tactile": tactile[i, :end], "action": action[i, :end],
+            "joint_vel": joint_vel[i, :end].reshape(end, arms, -1)[:, :, :7].reshape(end, arms * 7),
+            "phase": phase[i, :end], "success": ok,
+        })
+    return out
