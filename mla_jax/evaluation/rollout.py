@@ -327,3 +327,171 @@ def run_python_loop(env: RigEnv, controller: Controller, keys: jax.Array, policy
                     num_steps: Optional[int] = None) -> EpisodeOutcome:
     """``make_python_loop(env, controller, num_steps)(keys, policy_key)`` (compiles on each call)."""
     return make_python_loop(env, controller, num_steps)(keys, policy_key)
+
+
+# ------------------------------------------------------------------------------------------
+# Keyframe execution: the policy names the next keyframe, a servo loop drives the arm there.
+EXECUTION_MODES = ("chunks", "keyframes")
+
+
+@flax.struct.dataclass
+class KeyframeCarry:
+    """Per-environment memory of ``keyframe_controller`` (leading axis B everywhere)."""
+
+    policy: Any  # the wrapped controller's carry
+    target: jax.Array  # f32[B, A*7] absolute target per arm: xyz, Euler rpy, gripper command
+    hold: jax.Array  # f32[B, A] the gripper command in force until the target pose is reached
+    steps: jax.Array  # i32[B] control steps since the policy last gave this environment a target
+    arrived: jax.Array  # bool[B] the target pose has been reached (its gripper command is being sent)
+    opening: jax.Array  # f32[B, A] measured gripper opening at the previous control step
+    fresh: jax.Array  # bool[B] no target yet (the first step calls the policy)
+    calls: jax.Array  # i32[B] targets received so far
+
+
+def _wrap(x: jax.Array) -> jax.Array:
+    return (x + jnp.pi) % (2 * jnp.pi) - jnp.pi
+
+
+def rig_measure(env: RigEnv) -> Callable[[SimState], jax.Array]:
+    """The measured per-arm state (tcp xyz, Euler rpy, gripper opening) of a batch of rig
+    states: ``states -> f32[B, A*7]`` (``mla_jax.sim.control.arm_state``, what the policy's
+    ``observation/state`` holds)."""
+    from mla_jax.sim import control
+
+    arms = env.scene.arms
+    return lambda states: jax.vmap(lambda d: control.arm_state(d, arms))(states.data)
+
+
+def keyframe_controller(policy: Controller, env, *, pos_tol: float = 0.005, rot_tol: float = 0.05,
+                        timeout: int = 15, gripper_tol: float = 0.01, rotation: str = "delta",
+                        strategy: str = "cond", max_delta_pos: Optional[float] = None,
+                        max_delta_rot: Optional[float] = None,
+                        measure: Optional[Callable[[Any], jax.Array]] = None) -> Controller:
+    """Keyframe execution of ``policy``, as RLBench's planner executes PerAct's and MLA's keyframes.
+
+    The wrapped policy predicts keyframe actions (``mla_jax.data.actions.keyframe_action_chunks``
+    with action_source='keyframe': per arm the pose delta from the current state to the next
+    keyframe's state, and that keyframe's gripper value); only the first action of its chunk is
+    used. It becomes an absolute target (measured pose + delta; with ``rotation='absolute'`` the
+    rpy are the target's own). Then, every control step, the rig gets the delta from the
+    *measured* pose to the target, clipped to the rig's per-step limits (``MAX_DELTA_POS`` 5 cm,
+    ``MAX_DELTA_ROT`` 0.3 rad, or the tighter ``max_delta_pos``/``max_delta_rot``), with the
+    previous gripper command held until the pose is reached (move, then actuate the gripper, as
+    RLBench's ``MoveArmThenGripper``). A target is done when every arm is within ``pos_tol``
+    metres and ``rot_tol`` radians (each Euler angle) and, if its gripper command differs from
+    the held one, the command has been sent and every measured opening moved less than
+    ``gripper_tol`` in the last step (the fingers closed on the object or reached the command);
+    or after ``timeout`` control steps. An environment whose target is done gets a new one from
+    the policy at that step, so every target lasts at least one step.
+
+    Since environments finish their targets at different steps, the result is a controller with
+    ``actions_per_call=1`` and a per-environment carry (``KeyframeCarry``). ``strategy='cond'``
+    runs the policy (and renders, if it observes) under ``jax.lax.cond`` only at steps where some
+    environment needs a target, for the whole batch, and keeps the new targets (and the new
+    policy carry) of those environments; ``'select'`` runs it every step and selects the same way
+    (no conditional, the policy's full cost every step). Both give the same actions.
+
+    ``env`` supplies ``num_arms``, ``observe`` (the policy's observation is taken inside, so the
+    harness need not render every step) and, unless ``measure`` (``states -> f32[B, A*7]``) is
+    given, the measured state (``rig_measure``).
+    """
+    if rotation not in ("delta", "absolute"):
+        raise ValueError(f"rotation must be 'delta' or 'absolute', got {rotation!r}")
+    if strategy not in ("cond", "select"):
+        raise ValueError(f"strategy must be 'cond' or 'select', got {strategy!r}")
+    if timeout < 1 or pos_tol <= 0 or rot_tol <= 0:
+        raise ValueError(f"keyframe_controller: timeout >= 1, pos_tol > 0, rot_tol > 0 required")
+    from mla_jax.sim import control
+
+    arms = int(env.num_arms)
+    measure = measure or rig_measure(env)
+    max_pos = control.MAX_DELTA_POS if max_delta_pos is None else min(max_delta_pos, control.MAX_DELTA_POS)
+    max_rot = control.MAX_DELTA_ROT if max_delta_rot is None else min(max_delta_rot, control.MAX_DELTA_ROT)
+
+    def init(b: int) -> KeyframeCarry:
+        return KeyframeCarry(
+            policy=policy.init(b), target=jnp.zeros((b, arms * 7), jnp.float32),
+            hold=jnp.zeros((b, arms), jnp.float32), steps=jnp.zeros((b,), jnp.int32),
+            arrived=jnp.zeros((b,), bool), opening=jnp.zeros((b, arms), jnp.float32),
+            fresh=jnp.ones((b,), bool), calls=jnp.zeros((b,), jnp.int32))
+
+    def reached(target, pose):  # f32[B, A, 7] each -> bool[B]
+        pos_ok = jnp.linalg.norm(target[..., :3] - pose[..., :3], axis=-1) < pos_tol
+        rot_ok = jnp.max(jnp.abs(_wrap(target[..., 3:6] - pose[..., 3:6])), axis=-1) < rot_tol
+        return jnp.all(pos_ok & rot_ok, axis=-1)
+
+    def targets_from_policy(c: KeyframeCarry, states, pose, key):
+        rig = (jax.vmap(lambda s: env.observe(s, render=policy.renders))(states) if policy.observes else None)
+        actions, policy_carry = policy.chunk(c.policy, states, rig, key)
+        a = actions[:, 0].reshape(pose.shape)  # the next keyframe
+        rpy = _wrap(pose[..., 3:6] + a[..., 3:6]) if rotation == "delta" else a[..., 3:6]
+        target = jnp.concatenate([pose[..., :3] + a[..., :3], rpy, jnp.clip(a[..., 6:7], 0.0, 1.0)], axis=-1)
+        return target.reshape(c.target.shape).astype(jnp.float32), policy_carry
+
+    def act(c: KeyframeCarry, states, rig, key):
+        del rig  # the policy's observation is taken here, only when it is called
+        pose = measure(states).reshape(-1, arms, 7)
+        b = pose.shape[0]
+        opening = pose[..., 6]
+        target = c.target.reshape(b, arms, 7)
+        grip_changes = jnp.any(jnp.abs(target[..., 6] - c.hold) > 1e-3, axis=-1)
+        settled = jnp.all(jnp.abs(opening - c.opening) < gripper_tol, axis=-1)
+        done = reached(target, pose) & (~grip_changes | (c.arrived & settled))
+        need = c.fresh | done | (c.steps >= timeout)
+
+        if strategy == "cond":
+            new_target, new_policy = jax.lax.cond(
+                jnp.any(need), lambda: targets_from_policy(c, states, pose, key), lambda: (c.target, c.policy))
+        else:
+            new_target, new_policy = targets_from_policy(c, states, pose, key)
+
+        def pick(new, old):
+            return jnp.where(need.reshape((-1,) + (1,) * (new.ndim - 1)), new, old)
+
+        previous_grip = jnp.where(c.fresh[:, None], opening, target[..., 6])
+        hold = jnp.where(need[:, None], previous_grip, c.hold)
+        target = pick(new_target, c.target).reshape(b, arms, 7)
+        arrived = jnp.where(need, False, c.arrived) | reached(target, pose)
+        grip = jnp.where(arrived[:, None], target[..., 6], hold)
+        dp = target[..., :3] - pose[..., :3]
+        norm = jnp.linalg.norm(dp, axis=-1, keepdims=True)
+        dp = dp * jnp.minimum(1.0, max_pos / jnp.maximum(norm, 1e-9))
+        drpy = jnp.clip(_wrap(target[..., 3:6] - pose[..., 3:6]), -max_rot, max_rot)
+        action = jnp.concatenate([dp, drpy, jnp.clip(grip, 0.0, 1.0)[..., None]], axis=-1).reshape(b, arms * 7)
+        carry = KeyframeCarry(
+            policy=jax.tree_util.tree_map(pick, new_policy, c.policy), target=target.reshape(b, arms * 7),
+            hold=hold, steps=jnp.where(need, 0, c.steps) + 1, arrived=arrived, opening=opening,
+            fresh=jnp.zeros_like(c.fresh), calls=c.calls + need.astype(jnp.int32))
+        return action.astype(jnp.float32), carry
+
+    return Controller(init=init, act=act, observes=False, actions_per_call=1, renders=False)
+
+
+def keyframe_replay_controller(keyframe_states: jax.Array, keyframe_grippers: jax.Array,
+                               measure: Callable[[Any], jax.Array]) -> Controller:
+    """A stand-in keyframe policy that replays recorded keyframes (e.g. a scripted expert's, from
+    a demonstration with the same reset keys): call i of environment b returns the keyframe
+    action to ``keyframe_states[b, i]`` (the pose delta from the measured state, and
+    ``keyframe_grippers[b, i]``); past the last keyframe it keeps returning the last one.
+
+    keyframe_states: f32[B, K, A*7] (per arm xyz, rpy, gripper opening; the opening is unused);
+    keyframe_grippers: f32[B, K, A] the gripper value of each keyframe (its command);
+    measure: ``states -> f32[B, A*7]`` (``rig_measure(env)`` for the rig). The carry is the
+    per-environment index i32[B]; use it inside ``keyframe_controller``.
+    """
+    keyframe_states = jnp.asarray(keyframe_states, jnp.float32)
+    keyframe_grippers = jnp.asarray(keyframe_grippers, jnp.float32)
+    b, k, width = keyframe_states.shape
+    arms = width // 7
+
+    def act(index, states, rig, key):
+        del rig, key
+        pose = measure(states).reshape(-1, arms, 7)
+        i = jnp.minimum(index, k - 1)
+        goal = jnp.take_along_axis(keyframe_states, i[:, None, None], axis=1)[:, 0].reshape(-1, arms, 7)
+        grip = jnp.take_along_axis(keyframe_grippers, i[:, None, None], axis=1)[:, 0]
+        delta = jnp.concatenate([goal[..., :3] - pose[..., :3], _wrap(goal[..., 3:6] - pose[..., 3:6]),
+                                 grip[..., None]], axis=-1)
+        return delta.reshape(-1, arms * 7), index + 1
+
+    return Controller(init=lambda n: jnp.zeros((n,), jnp.int32), act=act, observes=False)
