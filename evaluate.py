@@ -4,11 +4,25 @@
     python evaluate.py --expert --tasks press_stamp --episodes 8          # the scripted experts
     python evaluate.py --checkpoint WORKDIR --tasks press_stamp --baseline  # + the Python-loop baseline
     python evaluate.py --checkpoint POST_WORKDIR --predictions 4 [--data DIR]  # next-keyframe figures
+    python evaluate.py --checkpoint WORKDIR --tasks lift_fragile --execution keyframes [--keyframe-timeout 15]
 
 Each batch of B environments is one compiled program (render -> point cloud -> tokenize ->
 KV-cached DDIM -> unnormalize -> IK -> physics, scanned over the episode). The report
 (``--out``/report.json) has per task the success rate, its interval, mean progress and
 episode length, and every episode's outcome.
+
+Execution (``--execution``): 'chunks' executes the first ``--execute-steps`` actions of each
+predicted chunk as per-step end-effector deltas, one policy call every k control steps (for
+policies trained on recorded per-step actions). 'keyframes' treats the policy's first action as
+the next keyframe (pose delta from the current state to the keyframe's state, and its gripper
+value, as ``config.data.action_source=keyframe`` trains it) and servos the arm to that absolute
+pose from the measured pose, within the rig's per-step limits, until it is reached within
+``--keyframe-pos-tol`` / ``--keyframe-rot-tol`` and the gripper has acted, or
+``--keyframe-timeout`` steps have passed; then the policy is called again, per environment
+(``mla_jax.evaluation.rollout.keyframe_controller``; RLBench's planner does this for PerAct and
+MLA). The default follows the checkpoint: 'keyframes' when it was trained on keyframe actions
+(its ``data.action_source``, or the registry default of its datasets when that is '': the rig's
+is 'keyframe'), else 'chunks'.
 """
 from __future__ import annotations
 
@@ -39,6 +53,15 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--ddim-steps", type=int, default=None, help="default: the checkpoint's num_ddim_steps")
     p.add_argument("--execute-steps", type=int, default=None,
                    help="actions of each predicted chunk executed per policy call (default: the checkpoint's)")
+    p.add_argument("--execution", choices=rollout.EXECUTION_MODES, default=None,
+                   help="'chunks' (per-step actions, k per call) or 'keyframes' (servo to each predicted keyframe); "
+                        "default: 'keyframes' for checkpoints trained on keyframe actions, else 'chunks'")
+    p.add_argument("--keyframe-timeout", type=int, default=15, help="keyframes: control steps before giving up a target")
+    p.add_argument("--keyframe-pos-tol", type=float, default=0.005, help="keyframes: metres counted as reached")
+    p.add_argument("--keyframe-rot-tol", type=float, default=0.05, help="keyframes: radians (each Euler angle)")
+    p.add_argument("--keyframe-strategy", choices=("cond", "select"), default="cond",
+                   help="keyframes: run the policy only at steps where an environment needs a target (cond) "
+                        "or every step, selecting per environment (select)")
     p.add_argument("--max-steps", type=int, default=None, help="control steps per episode (default: the task's)")
     p.add_argument("--videos", type=int, default=2, help="episodes per task saved as GIF with tactile traces")
     p.add_argument("--baseline", action="store_true", help="also time the Python-loop baseline on one batch")
@@ -55,6 +78,8 @@ def parse_args(argv=None) -> argparse.Namespace:
         p.error("--predictions needs --checkpoint")
     if args.episodes < 1 or args.batch < 1:
         p.error("--episodes and --batch must be >= 1")
+    if args.expert and args.execution == "keyframes":
+        p.error("--execution keyframes needs a checkpoint (the scripted experts act per step)")
     return args
 
 
@@ -83,20 +108,30 @@ def load_bundle(checkpoint: pathlib.Path, task_name: str) -> rollout.PolicyBundl
         inputs=ckpt.inputs,
         execute_steps=rollout.resolve_execute_steps(ckpt.execute_steps, ckpt.config.action_horizon),
         privileged_state=ckpt.privileged_state,
+        action_source=ckpt.action_source,
     )
 
 
-def controller_for(args, task, env, batch: int) -> rollout.Controller:
+def controller_for(args, task, env, batch: int) -> tuple[rollout.Controller, str]:
+    """The task's controller and its execution mode ('chunks' or 'keyframes')."""
     if args.expert:
-        return rollout.expert_controller(env)
+        return rollout.expert_controller(env), "chunks"
     bundle = load_bundle(args.checkpoint, task.name)
     if bundle.config.num_arms != env.num_arms:
         raise ValueError(
             f"checkpoint model has num_arms={bundle.config.num_arms}, task {task.name!r} has {env.num_arms}"
         )
     steps = args.ddim_steps or bundle.config.num_ddim_steps
-    return rollout.mla_policy_controller(bundle, env.instruction, batch, num_steps=steps,
-                                         execute_steps=args.execute_steps)
+    execution = rollout.resolve_execution(args.execution, bundle.action_source)
+    if execution == "chunks":
+        return rollout.mla_policy_controller(bundle, env.instruction, batch, num_steps=steps,
+                                             execute_steps=args.execute_steps), execution
+    if args.execute_steps not in (None, 1):
+        print(f"note: --execute-steps {args.execute_steps} is ignored with keyframe execution "
+              "(each call's first action is the next keyframe)", file=sys.stderr)
+    policy = rollout.mla_policy_controller(bundle, env.instruction, batch, num_steps=steps, execute_steps=1)
+    return rollout.keyframe_controller(policy, env, pos_tol=args.keyframe_pos_tol, rot_tol=args.keyframe_rot_tol,
+                                       timeout=args.keyframe_timeout, strategy=args.keyframe_strategy), execution
 
 
 def evaluate_task(args, name: str, out_dir: pathlib.Path) -> tuple[report_lib.TaskResult, dict]:
@@ -106,7 +141,7 @@ def evaluate_task(args, name: str, out_dir: pathlib.Path) -> tuple[report_lib.Ta
     task = get_task(name)
     env = make_env(task)
     batch = min(args.batch, args.episodes)
-    controller = controller_for(args, task, env, batch)
+    controller, execution = controller_for(args, task, env, batch)
     horizon = args.max_steps or env.episode_length
     run = rollout.make_fused_evaluation(env, controller, horizon, record=args.videos > 0)
     num_batches = -(-args.episodes // batch)
@@ -134,6 +169,7 @@ def evaluate_task(args, name: str, out_dir: pathlib.Path) -> tuple[report_lib.Ta
         "rate_includes_compile": len(timings) == 1,
         "batch": batch,
         "control_steps": horizon,
+        "execution": execution,
     }
     if args.baseline:
         loop = rollout.make_python_loop(env, controller, horizon)
@@ -175,7 +211,7 @@ def main(argv=None) -> int:
     path = report_lib.write_report(out_dir / "report.json", results, meta)
     print(report_lib.format_table(results))
     for name, s in speeds.items():
-        line = f"{name}: {s['episodes_per_s']:.2f} episodes/s fused (B={s['batch']})"
+        line = f"{name}: {s['episodes_per_s']:.2f} episodes/s fused (B={s['batch']}, {s['execution']} execution)"
         if s["rate_includes_compile"]:
             line += " (one batch only: includes compilation)"
         if "fused_over_loop" in s:

@@ -169,3 +169,30 @@ def test_bad_arguments():
         rollout.keyframe_controller(fixed_delta_policy([0.0] * 7), env, strategy="every", measure=measure)
     with pytest.raises(ValueError, match="rotation"):
         rollout.keyframe_controller(fixed_delta_policy([0.0] * 7), env, rotation="quat", measure=measure)
+
+
+def test_execution_follows_the_checkpoints_action_source():
+    from mla_jax.training.checkpoints import resolve_action_source
+
+    # '' keeps each dataset's registry default: the rig's datasets train on keyframe actions
+    assert resolve_action_source({"data": {"action_source": ""}}, ["mla_rig_press_stamp"]) == "keyframe"
+    assert resolve_action_source({"data": {"action_source": "recorded"}}, ["mla_rig_press_stamp"]) == "recorded"
+    assert resolve_action_source({}, ["mla_rig_press_stamp", "bridge_dataset"]) == "mixed"
+    assert resolve_action_source({}, []) == "" and resolve_action_source({}, ["not_a_dataset"]) == ""
+    assert rollout.resolve_execution(None, "keyframe") == "keyframes"
+    for source in ("recorded", "mixed", ""):
+        assert rollout.resolve_execution(None, source) == "chunks"
+    assert rollout.resolve_execution("chunks", "keyframe") == "chunks"
+    with pytest.raises(ValueError, match="execution"):
+        rollout.resolve_execution("waypoints", "keyframe")
+
+
+def test_evaluate_cli_execution_flags():
+    import evaluate
+
+    args = evaluate.parse_args(["--checkpoint", "w", "--tasks", "lift_fragile", "--execution", "keyframes",
+                                "--keyframe-timeout", "9"])
+    assert args.execution == "keyframes" and args.keyframe_timeout == 9 and args.keyframe_strategy == "cond"
+    assert evaluate.parse_args(["--checkpoint", "w", "--tasks", "lift_fragile"]).execution is None
+    with pytest.raises(SystemExit):
+        evaluate.parse_args(["--expert", "--tasks", "lift_fragile", "--execution", "keyframes"])

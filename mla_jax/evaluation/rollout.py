@@ -156,6 +156,7 @@ class PolicyBundle:
     inputs: Optional[tuple] = None  # modalities it was trained on (None: all of config.modalities)
     execute_steps: int = 1  # actions of each predicted chunk executed before the next call
     privileged_state: bool = False  # trained with the object poses appended to its state
+    action_source: str = ""  # what its actions are: 'keyframe' | 'recorded' ('' unknown; see resolve_execution)
 
 
 def resolve_execute_steps(execute_steps: Optional[int], action_horizon: int) -> int:
@@ -360,6 +361,17 @@ def rig_measure(env: RigEnv) -> Callable[[SimState], jax.Array]:
 
     arms = env.scene.arms
     return lambda states: jax.vmap(lambda d: control.arm_state(d, arms))(states.data)
+
+
+def resolve_execution(execution: Optional[str], action_source: str) -> str:
+    """How to execute a policy: ``execution`` ('chunks' | 'keyframes') if given, else 'keyframes'
+    for a policy trained on keyframe actions (``action_source == 'keyframe'``) and 'chunks' for
+    any other (recorded per-step actions, or unknown)."""
+    if execution is None or execution == "":
+        return "keyframes" if action_source == "keyframe" else "chunks"
+    if execution not in EXECUTION_MODES:
+        raise ValueError(f"execution must be one of {EXECUTION_MODES}, got {execution!r}")
+    return execution
 
 
 def keyframe_controller(policy: Controller, env, *, pos_tol: float = 0.005, rot_tol: float = 0.05,

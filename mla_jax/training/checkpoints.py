@@ -156,7 +156,11 @@ class PolicyCheckpoint:
     ``sample_actions``; statistics: ``{dataset name: DatasetStatistics}`` or None;
     inputs: the modalities it was trained on (its config's ``inputs``), None when the meta
     records no training config; execute_steps: the actions of each predicted chunk to execute
-    per policy call (its config's ``eval.execute_steps``; 0 when not recorded: half the horizon).
+    per policy call (its config's ``eval.execute_steps``; 0 when not recorded: half the horizon);
+    action_source: what its actions are, 'keyframe' (pose deltas to the next keyframe: evaluate
+    it with keyframe execution) or 'recorded' (per-step actions: execute them as chunks), from its
+    config's ``data.action_source`` or, when that is '' (each dataset's registry default), from
+    the datasets it has statistics for ('' when unknown, 'mixed' when they disagree).
     """
 
     config: MLAConfig
@@ -166,6 +170,26 @@ class PolicyCheckpoint:
     inputs: Optional[tuple]
     execute_steps: int = 0
     privileged_state: bool = False  # its config's data.privileged_state (object poses in the state)
+    action_source: str = ""  # 'keyframe' | 'recorded' | 'mixed' | '' (unknown)
+
+
+def resolve_action_source(train_config: dict, dataset_names) -> str:
+    """The action source a training config used: its ``data.action_source``, or when that is ''
+    the registry default shared by ``dataset_names`` ('' if none are known, 'mixed' if they differ)."""
+    explicit = (train_config.get("data") or {}).get("action_source", "") or ""
+    if explicit:
+        return explicit
+    from mla_jax.data.registry import get_spec
+
+    sources = set()
+    for name in dataset_names or ():
+        try:
+            sources.add(get_spec(name).default_action_source)
+        except KeyError:
+            return ""
+    if not sources:
+        return ""
+    return sources.pop() if len(sources) == 1 else "mixed"
 
 
 def load_policy_checkpoint(path) -> PolicyCheckpoint:
@@ -174,14 +198,16 @@ def load_policy_checkpoint(path) -> PolicyCheckpoint:
     meta = out["meta"]
     train_config = meta.get("train_config") or {}
     inputs = train_config.get("inputs")
+    statistics = _stats_from_json(meta.get("dataset_statistics"))
     return PolicyCheckpoint(
         config=MLAConfig.from_dict(meta["model_config"]),
         params={"params": out["params"]["policy"]},
-        statistics=_stats_from_json(meta.get("dataset_statistics")),
+        statistics=statistics,
         tokenizer=deserialize_tokenizer(meta.get("tokenizer")),
         inputs=None if inputs is None else tuple(inputs),
         execute_steps=int((train_config.get("eval") or {}).get("execute_steps", 0)),
         privileged_state=bool((train_config.get("data") or {}).get("privileged_state", False)),
+        action_source=resolve_action_source(train_config, sorted(statistics or {})),
     )
 
 
