@@ -56,7 +56,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--execution", choices=rollout.EXECUTION_MODES, default=None,
                    help="'chunks' (per-step actions, k per call) or 'keyframes' (servo to each predicted keyframe); "
                         "default: 'keyframes' for checkpoints trained on keyframe actions, else 'chunks'")
-    p.add_argument("--keyframe-timeout", type=int, default=15, help="keyframes: control steps before giving up a target")
+    p.add_argument("--keyframe-timeout", type=int, default=15,
+                   help="keyframes: control steps before giving up a target")
     p.add_argument("--keyframe-pos-tol", type=float, default=0.005, help="keyframes: metres counted as reached")
     p.add_argument("--keyframe-rot-tol", type=float, default=0.05, help="keyframes: radians (each Euler angle)")
     p.add_argument("--keyframe-strategy", choices=("cond", "select"), default="cond",

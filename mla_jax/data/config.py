@@ -98,8 +98,8 @@ class KeyframeConfig:
 
 
 _PERACT_FIELDS = ("mode", "stopping_delta", "stop_buffer", "min_gap", "gripper_threshold")
-_RIG_FIELDS = ("rest_speed", "rest_rot_speed", "move_speed", "move_rot_speed", "slowdown", "gripper_delta", "contact_force",
-               "contact_release", "shear_force", "contact_frames")
+_RIG_FIELDS = ("rest_speed", "rest_rot_speed", "move_speed", "move_rot_speed", "slowdown", "gripper_delta",
+               "contact_force", "contact_release", "shear_force", "contact_frames")
 
 
 @dataclasses.dataclass(frozen=True)

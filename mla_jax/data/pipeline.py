@@ -9,7 +9,6 @@ Python side tokenizes the instructions and packs numpy ``Batch`` objects.
 """
 from __future__ import annotations
 
-import dataclasses
 import pathlib
 from typing import Dict, Iterator, List, Optional
 

@@ -18,6 +18,19 @@ called. ``mla_policy_controller`` builds one from a checkpoint's model (no carry
 the first k of its H predicted actions), and ``expert_controller`` wraps a task's scripted
 expert (its phase machine is the carry), so the harness itself can be tested against the
 experts' known success rates.
+
+Keyframe execution (``keyframe_controller``) wraps a policy trained on keyframe actions
+(``config.data.action_source=keyframe``, the rig's default): each call's first action is the
+next keyframe, a pose delta from the current state plus the keyframe's gripper value; it becomes
+an absolute target pose that is servoed to from the *measured* pose over as many control steps
+as it takes (the rig's per-step limits clip each delta), the gripper acting on arrival, until it
+is reached or a timeout passes; only then is the policy called again, as RLBench's planner
+executes PerAct's and MLA's keyframes. The wrapper is itself a Controller with
+``actions_per_call=1`` and a per-environment carry (``KeyframeCarry``), calling the policy under
+``lax.cond`` at the steps where some environment needs a new target, so it runs in both
+harnesses unchanged. ``keyframe_replay_controller`` replays recorded keyframes (a scripted
+expert's) as a stand-in policy; ``resolve_execution`` picks the mode from a checkpoint's
+action source (evaluate.py ``--execution``).
 """
 from __future__ import annotations
 
@@ -412,7 +425,8 @@ def keyframe_controller(policy: Controller, env, *, pos_tol: float = 0.005, rot_
     if strategy not in ("cond", "select"):
         raise ValueError(f"strategy must be 'cond' or 'select', got {strategy!r}")
     if timeout < 1 or pos_tol <= 0 or rot_tol <= 0:
-        raise ValueError(f"keyframe_controller: timeout >= 1, pos_tol > 0, rot_tol > 0 required")
+        raise ValueError(f"keyframe_controller: timeout >= 1, pos_tol > 0, rot_tol > 0 required, got "
+                         f"{timeout}, {pos_tol}, {rot_tol}")
     from mla_jax.sim import control
 
     arms = int(env.num_arms)
