@@ -8,8 +8,8 @@ Measures, each as the median of ``--repeats`` timed runs after one compile:
   * MJX control steps: ``jit(scan(vmap(env.step)))`` (IK + 20 physics substeps + forward + tactile);
   * MuJoCo C: ``mj_step`` in a Python loop on one thread, and ``mujoco.rollout`` with 2 threads
     at B = 256;
-  * rendering: ``jit(vmap(env.observe))`` (64x64 RGB-D ray cast + point cloud FPS to 1024 +
-    tactile) frames per second, and the render alone;
+  * rendering: ``jit(vmap(env.observe))`` (64x64 RGB-D ray cast + point cloud: the kept pixels
+    re-cast 2 x 2, FPS to 1024 + tactile) frames per second, and the render alone;
   * JIT compile time of each function, and per rig task (``--tasks``): the compile time of one
     control step and of the expert rollout that ``make_demos`` runs (a whole episode of
     expert + physics + rendering for ``--task-batch`` environments), with that rollout's
