@@ -1,10 +1,12 @@
 #!/usr/bin/env bash
-# One command on a fresh machine: install, make the rig's default demonstrations, train the
-# small preset's SFT stage on them, and evaluate the result in the rig.
+# One command on a fresh machine: install, make the rig's press_stamp demonstrations, train a
+# policy on them and evaluate it in the rig, printing its success rate with a Wilson 95% interval.
 #   bash scripts/quickstart.sh [extra --config.x=y overrides for train.py]
+# The default is the ladder's first rung (scripts/ladder.sh): the tiny preset fed the robot state
+# plus the objects' poses (no perception), which trains in minutes on 2 CPU cores.
+# RUNG=full trains the multisensory rig preset (image, point cloud, tactile, state, text) instead.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/install.sh
-python train.py --config configs/sft.py --config.steps=300 --config.save_every=100 \
-  --config.workdir=runs/quickstart --config.data.demo_tasks=press_stamp,lift_fragile "$@"
-python evaluate.py --checkpoint runs/quickstart --tasks press_stamp,lift_fragile --episodes 8 --batch 8
+RUNG=${RUNG:-privileged} TASK=${TASK:-press_stamp} STEPS=${STEPS:-10000} EVAL_EPISODES=${EVAL_EPISODES:-50} \
+  OUT=${OUT:-runs/quickstart} bash scripts/ladder.sh --config.progress_bar=False "$@"
