@@ -28,6 +28,8 @@ common=(--config.workdir="$OUT/train" --config.steps="$STEPS" --config.batch_siz
         --config.save_every=500 --config.log_every=50 --config.optimizer.warmup_steps=100
         --config.data.dataset_dirs="$data" --config.data.action_source=recorded --config.data.anchors=all
         --config.model.action_horizon="$HORIZON")
+# (importing MuJoCo may print a notice first: the answer is the last line)
+arms=$(python -c "from mla_jax.sim.tasks import get_task; print(get_task('$TASK').num_arms)" 2>/dev/null | tail -n 1)
 case "$RUNG" in
   privileged)
     # The object poses (xyz + quaternion per task object) ride in the state token; the sequence
@@ -37,13 +39,11 @@ case "$RUNG" in
     if [ "$objects" = "0" ]; then
       echo "$data records no object poses: regenerate it with mla_jax.sim.make_demos" >&2; exit 2
     fi
-    arms=$(python -c "from mla_jax.sim.tasks import get_task; print(get_task('$TASK').num_arms)" 2>/dev/null | tail -n 1)
     rung=(--config.model.preset=tiny --config.model.num_arms="$arms"
           --config.model.state_dim=$((7 * arms + 7 * objects))
           --config.model.modalities="('state',)" --config.inputs="('state',)"
           --config.data.privileged_state=True --config.loss.contrastive_weight=0) ;;
   full)
-    arms=$(python -c "from mla_jax.sim.tasks import get_task; print(get_task('$TASK').num_arms)" 2>/dev/null | tail -n 1)
     rung=(--config.model.preset=rig --config.model.num_arms="$arms") ;;
   *) echo "unknown RUNG=$RUNG (privileged | full)" >&2; exit 2 ;;
 esac
