@@ -36,7 +36,7 @@ class PoseEnv:
             p, a = state["pose"][7 * i : 7 * i + 7], control.clip_action(action[7 * i : 7 * i + 7])
             xyz = p[:3] + a[:3]
             xyz = xyz.at[2].set(jnp.maximum(xyz[2], 0.0))
-            rpy = rollout._wrap(p[3:6] + a[3:6])
+            rpy = rollout.wrap_angle(p[3:6] + a[3:6])
             g = p[6] + jnp.clip(a[6] - p[6], -0.5, 0.5)
             out.append(jnp.concatenate([xyz, rpy, g[None]]))
         return {"pose": jnp.concatenate(out), "step": state["step"] + 1}

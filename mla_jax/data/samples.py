@@ -96,13 +96,13 @@ def episode_samples(ep: Episode, stats: Optional[DatasetStatistics], opts: Sampl
         if stats is not None and stats.state is not None:
             state = normalize(state, stats.state)
         want = opts.state_dim or opts.num_arms * STATE_DIM_PER_ARM
-        if state.shape[-1] != arms * STATE_DIM_PER_ARM or want != opts.num_arms * STATE_DIM_PER_ARM:
-            if state.shape[-1] != want:  # a privileged state (object poses appended) is not padded per arm
-                raise DataError(f"state has {state.shape[-1]} values per frame, the model's state_dim is {want}",
-                                dataset=ep.dataset, episode=ep.episode_id, key="observation/state")
+        if state.shape[-1] == arms * STATE_DIM_PER_ARM and want == opts.num_arms * STATE_DIM_PER_ARM:
+            out["state"] = _pad_arms(state, arms, opts.num_arms, STATE_DIM_PER_ARM)
+        elif state.shape[-1] == want:  # a privileged state (object poses appended) is not padded per arm
             out["state"] = state.astype(np.float32)
         else:
-            out["state"] = _pad_arms(state, arms, opts.num_arms, STATE_DIM_PER_ARM)
+            raise DataError(f"state has {state.shape[-1]} values per frame, the model's state_dim is {want}",
+                            dataset=ep.dataset, episode=ep.episode_id, key="observation/state")
         out["state_present"] = np.ones(s, bool)
     else:
         out["state"] = np.zeros((s, opts.state_dim or opts.num_arms * STATE_DIM_PER_ARM), np.float32)

@@ -45,6 +45,8 @@ import numpy as np
 from mla_jax.geometry import farthest_point_sample, gather_points
 from mla_jax.model.config import MLAConfig
 from mla_jax.model.policy import MLAPolicy, sample_actions
+from mla_jax.sim import control
+from mla_jax.sim.control import wrap_angle
 from mla_jax.sim.env import RigEnv, RigObservation, SimState
 from mla_jax.types import Observation
 
@@ -362,16 +364,10 @@ class KeyframeCarry:
     calls: jax.Array  # i32[B] targets received so far
 
 
-def _wrap(x: jax.Array) -> jax.Array:
-    return (x + jnp.pi) % (2 * jnp.pi) - jnp.pi
-
-
 def rig_measure(env: RigEnv) -> Callable[[SimState], jax.Array]:
     """The measured per-arm state (tcp xyz, Euler rpy, gripper opening) of a batch of rig
     states: ``states -> f32[B, A*7]`` (``mla_jax.sim.control.arm_state``, what the policy's
     ``observation/state`` holds)."""
-    from mla_jax.sim import control
-
     arms = env.scene.arms
     return lambda states: jax.vmap(lambda d: control.arm_state(d, arms))(states.data)
 
@@ -443,14 +439,14 @@ def keyframe_controller(policy: Controller, env, *, pos_tol: float = 0.005, rot_
 
     def reached(target, pose):  # f32[B, A, 7] each -> bool[B]
         pos_ok = jnp.linalg.norm(target[..., :3] - pose[..., :3], axis=-1) < pos_tol
-        rot_ok = jnp.max(jnp.abs(_wrap(target[..., 3:6] - pose[..., 3:6])), axis=-1) < rot_tol
+        rot_ok = jnp.max(jnp.abs(wrap_angle(target[..., 3:6] - pose[..., 3:6])), axis=-1) < rot_tol
         return jnp.all(pos_ok & rot_ok, axis=-1)
 
     def targets_from_policy(c: KeyframeCarry, states, pose, key):
         rig = (jax.vmap(lambda s: env.observe(s, render=policy.renders))(states) if policy.observes else None)
         actions, policy_carry = policy.chunk(c.policy, states, rig, key)
         a = actions[:, 0].reshape(pose.shape)  # the next keyframe
-        rpy = _wrap(pose[..., 3:6] + a[..., 3:6]) if rotation == "delta" else a[..., 3:6]
+        rpy = wrap_angle(pose[..., 3:6] + a[..., 3:6]) if rotation == "delta" else a[..., 3:6]
         target = jnp.concatenate([pose[..., :3] + a[..., :3], rpy, jnp.clip(a[..., 6:7], 0.0, 1.0)], axis=-1)
         return target.reshape(c.target.shape).astype(jnp.float32), policy_carry
 
@@ -482,7 +478,7 @@ def keyframe_controller(policy: Controller, env, *, pos_tol: float = 0.005, rot_
         dp = target[..., :3] - pose[..., :3]
         norm = jnp.linalg.norm(dp, axis=-1, keepdims=True)
         dp = dp * jnp.minimum(1.0, max_pos / jnp.maximum(norm, 1e-9))
-        drpy = jnp.clip(_wrap(target[..., 3:6] - pose[..., 3:6]), -max_rot, max_rot)
+        drpy = jnp.clip(wrap_angle(target[..., 3:6] - pose[..., 3:6]), -max_rot, max_rot)
         action = jnp.concatenate([dp, drpy, jnp.clip(grip, 0.0, 1.0)[..., None]], axis=-1).reshape(b, arms * 7)
         carry = KeyframeCarry(
             policy=jax.tree_util.tree_map(pick, new_policy, c.policy), target=target.reshape(b, arms * 7),
@@ -516,7 +512,7 @@ def keyframe_replay_controller(keyframe_states: jax.Array, keyframe_grippers: ja
         i = jnp.minimum(index, k - 1)
         goal = jnp.take_along_axis(keyframe_states, i[:, None, None], axis=1)[:, 0].reshape(-1, arms, 7)
         grip = jnp.take_along_axis(keyframe_grippers, i[:, None, None], axis=1)[:, 0]
-        delta = jnp.concatenate([goal[..., :3] - pose[..., :3], _wrap(goal[..., 3:6] - pose[..., 3:6]),
+        delta = jnp.concatenate([goal[..., :3] - pose[..., :3], wrap_angle(goal[..., 3:6] - pose[..., 3:6]),
                                  grip[..., None]], axis=-1)
         return delta.reshape(-1, arms * 7), index + 1
 
