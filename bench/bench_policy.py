@@ -86,7 +86,7 @@ def bench_forward_flops(preset: str, batch: int, repeats: int) -> dict:
     obs = random_observation(cfg, batch)
     x = jnp.zeros((batch, cfg.action_horizon, cfg.action_dim), jnp.float32)
     t = jnp.zeros((batch,), jnp.int32)
-    forward = jax.jit(lambda p, o, x, t: model.apply(p, o, x, t).eps)
+    forward = jax.jit(lambda p, o, x, t: model.apply(p, o, x, t).prediction)
     compiled = forward.lower(params, obs, x, t).compile()
     cost = compiled.cost_analysis()
     cost = cost[0] if isinstance(cost, (list, tuple)) else cost

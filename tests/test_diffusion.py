@@ -90,6 +90,54 @@ def test_ddim_loop_equals_diffusers_loop():
     assert np.abs(np.asarray(got) - x_T).max() > 0.1
 
 
+@pytest.mark.parametrize("prediction_type", ["sample", "v_prediction", "epsilon"])
+@pytest.mark.parametrize("clip_sample", [False, True])
+def test_ddim_loop_equals_diffusers_for_each_prediction_type(prediction_type, clip_sample):
+    sched = dif.make_schedule(100)
+    x_T = np.random.default_rng(2).normal(size=(3, 2, 7)).astype(np.float32) * 1.5
+
+    def denoise(x, t):  # outputs big enough that clipping x0 to [-1, 1] changes the chain
+        return 0.3 * x + jnp.sin(t.astype(jnp.float32))[:, None, None]
+
+    got = jax.jit(lambda x: dif.sample(denoise, sched, x, 4, "ddim", prediction_type=prediction_type,
+                                       clip_sample=clip_sample))(x_T)
+    ref = diffusers.DDIMScheduler(num_train_timesteps=100, beta_schedule="squaredcos_cap_v2",
+                                  clip_sample=clip_sample, prediction_type=prediction_type)
+    ref.set_timesteps(4)
+    x = torch.from_numpy(x_T)
+    for t in ref.timesteps:
+        x = ref.step(torch.from_numpy(_fake_eps(x.numpy(), float(t))).float(), t, x, eta=0.0).prev_sample
+    np.testing.assert_allclose(np.asarray(got), x.numpy(), atol=1e-5)
+    if clip_sample:  # the last step returns the clipped x0 estimate
+        assert np.abs(np.asarray(got)).max() <= 1.0 + 1e-6
+
+
+def test_training_targets_hand_formula_and_split_inverts_them():
+    sched = dif.make_schedule(100)
+    rng = np.random.default_rng(3)
+    x0 = rng.uniform(-1, 1, (4, 2, 7)).astype(np.float32)
+    eps = rng.normal(size=(4, 2, 7)).astype(np.float32)
+    t = jnp.array([0, 25, 60, 99])
+    a = np.cumprod(1 - np.minimum(1 - np.array([_alpha_bar(k + 1) / _alpha_bar(k) for k in range(100)]), 0.999))[[0, 25, 60, 99]]
+    sa, sb = np.sqrt(a)[:, None, None], np.sqrt(1 - a)[:, None, None]
+    x_t = dif.q_sample(sched, x0, t, eps)
+    np.testing.assert_allclose(np.asarray(dif.training_target(sched, x0, eps, t, "v_prediction")), sa * eps - sb * x0,
+                               atol=1e-5)
+    np.testing.assert_array_equal(np.asarray(dif.training_target(sched, x0, eps, t, "sample")), x0)
+    np.testing.assert_array_equal(np.asarray(dif.training_target(sched, x0, eps, t, "epsilon")), eps)
+    for kind in dif.PREDICTION_TYPES:
+        got_x0, got_eps = dif.split_prediction(sched, x_t, dif.training_target(sched, x0, eps, t, kind), t, kind)
+        # t = 99 has abar ~ 4e-5, so an epsilon denoiser's x0 is ill-conditioned there: compare t < 99
+        np.testing.assert_allclose(np.asarray(got_x0)[:3], x0[:3], atol=2e-3, err_msg=kind)
+        np.testing.assert_allclose(np.asarray(got_eps), eps, atol=2e-3, err_msg=kind)
+    with pytest.raises(ValueError, match="prediction_type"):
+        dif.training_target(sched, x0, eps, t, "noise")
+
+
+def _alpha_bar(step):
+    return math.cos((step / 100 + 0.008) / 1.008 * math.pi / 2) ** 2
+
+
 def test_ddim_final_alpha_option_matches_set_alpha_to_one_false():
     sched = dif.make_schedule(100, final_alpha_cumprod=None)
     x_t = np.linspace(-1, 1, 14, dtype=np.float32).reshape(2, 1, 7)

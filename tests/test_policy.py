@@ -48,6 +48,7 @@ def test_config_dict_round_trip_and_derived_fields():
     (dict(image_size=30), "image_size=30 is not a multiple of patch_size=14"),
     (dict(point_stages=((80, 8),)), r"point_stages\[0\]"),
     (dict(num_ddim_steps=0), "num_ddim_steps"),
+    (dict(prediction_type="x0"), r"prediction_type='x0'"),
     (dict(max_text_len=5000), "max_seq_len"),
 ])
 def test_config_rejects_bad_values(overrides, match):
@@ -98,16 +99,16 @@ def test_output_shapes_and_zero_init_head(setup):
     x, t = _actions(cfg, 0)
     out = fwd(setup["params"], obs, x, t)
     d = cfg.d_model
-    assert out.eps.shape == (B, 1, 7) and out.eps.dtype == jnp.float32
+    assert out.prediction.shape == (B, 1, 7) and out.prediction.dtype == jnp.float32
     assert out.image_features.shape == (B, 4, d) and out.point_features.shape == (B, 8, d)
     assert out.tactile_features.shape == (B, 1, d) and out.point_centers.shape == (B, 8, 3)
     assert out.last_hidden.shape == (B, cfg.seq_len, d) and out.token_mask.shape == (B, cfg.seq_len)
     text0, _ = token_layout(cfg)["text"]
     np.testing.assert_array_equal(np.asarray(out.token_mask[:, text0:text0 + cfg.max_text_len]),
                                   np.asarray(obs.text_mask))
-    assert np.abs(np.asarray(out.eps)).max() > 1e-3
+    assert np.abs(np.asarray(out.prediction)).max() > 1e-3
     # An untrained head predicts exactly zero noise (zero-initialised last layer, as in the official code).
-    np.testing.assert_array_equal(np.asarray(fwd(setup["zero_eps_params"], obs, x, t).eps), 0.0)
+    np.testing.assert_array_equal(np.asarray(fwd(setup["zero_eps_params"], obs, x, t).prediction), 0.0)
 
 
 def test_prefix_is_causally_independent_of_actions_and_timestep(setup):
@@ -119,7 +120,7 @@ def test_prefix_is_causally_independent_of_actions_and_timestep(setup):
     np.testing.assert_array_equal(np.asarray(out_a.last_hidden[:, :p]), np.asarray(out_b.last_hidden[:, :p]))
     for name in ("image_features", "point_features", "tactile_features"):
         np.testing.assert_array_equal(np.asarray(getattr(out_a, name)), np.asarray(getattr(out_b, name)))
-    assert np.abs(np.asarray(out_a.eps - out_b.eps)).max() > 1e-4  # the suffix does see its inputs
+    assert np.abs(np.asarray(out_a.prediction - out_b.prediction)).max() > 1e-4  # the suffix does see its inputs
 
 
 def test_cached_denoise_equals_full_forward(setup):
@@ -129,7 +130,7 @@ def test_cached_denoise_equals_full_forward(setup):
     cache, prefix_len = jax.jit(lambda p, o: model.apply(p, o, method=MLAPolicy.encode_prefix))(params, obs)
     assert prefix_len == cfg.prefix_len
     eps = jax.jit(lambda p, c, x, t: model.apply(p, c, x, t, method=MLAPolicy.denoise_suffix))(params, cache, x, t)
-    full = setup["forward"](params, obs, x, t).eps
+    full = setup["forward"](params, obs, x, t).prediction
     np.testing.assert_allclose(np.asarray(eps), np.asarray(full), atol=1e-5)
 
 
@@ -158,7 +159,7 @@ def test_absent_modality_values_do_not_matter(setup, field, present):
     junk[0] = np.random.default_rng(5).normal(size=junk[0].shape) * 3.0
     obs_junk = obs.replace(**{field: jnp.asarray(junk)})
     out, out_junk = fwd(setup["params"], obs, x, t), fwd(setup["params"], obs_junk, x, t)
-    for name in ("eps", "last_hidden", "image_features", "point_features", "tactile_features", "point_centers"):
+    for name in ("prediction", "last_hidden", "image_features", "point_features", "tactile_features", "point_centers"):
         np.testing.assert_array_equal(np.asarray(getattr(out, name)), np.asarray(getattr(out_junk, name)),
                                       err_msg=name)
     start, stop = token_layout(cfg)[field]
@@ -167,7 +168,7 @@ def test_absent_modality_values_do_not_matter(setup, field, present):
     present_junk = obs.replace(**{present: jnp.array([True, True]), field: jnp.asarray(junk)})
     moved = fwd(setup["params"], present_junk, x, t)
     base = fwd(setup["params"], obs.replace(**{present: jnp.array([True, True])}), x, t)
-    assert np.abs(np.asarray(moved.eps[0] - base.eps[0])).max() > 1e-5
+    assert np.abs(np.asarray(moved.prediction[0] - base.prediction[0])).max() > 1e-5
 
 
 def test_padded_text_tokens_do_not_change_output(setup):
@@ -179,14 +180,14 @@ def test_padded_text_tokens_do_not_change_output(setup):
     tokens[1, 5:] = cfg.llama.vocab_size + 100  # even ids outside the vocabulary are inert when padded
     out = fwd(setup["params"], obs, x, t)
     out_b = fwd(setup["params"], obs.replace(text_tokens=jnp.asarray(tokens)), x, t)
-    np.testing.assert_array_equal(np.asarray(out.eps), np.asarray(out_b.eps))
+    np.testing.assert_array_equal(np.asarray(out.prediction), np.asarray(out_b.prediction))
     text0, _ = token_layout(cfg)["text"]
     np.testing.assert_array_equal(np.asarray(out.last_hidden[:, : text0 + 5]),
                                   np.asarray(out_b.last_hidden[:, : text0 + 5]))
     # A real (masked-in) token does matter.
     tokens[0, 3] = (tokens[0, 3] + 1) % cfg.llama.vocab_size
     out_c = fwd(setup["params"], obs.replace(text_tokens=jnp.asarray(tokens)), x, t)
-    assert np.abs(np.asarray(out_c.eps[0] - out.eps[0])).max() > 1e-5
+    assert np.abs(np.asarray(out_c.prediction[0] - out.prediction[0])).max() > 1e-5
 
 
 def test_positions_count_real_tokens_only(setup):
@@ -194,10 +195,10 @@ def test_positions_count_real_tokens_only(setup):
     cfg, params = setup["cfg"], setup["params"]
     x, t = _actions(cfg, 0)
     obs = _observation(cfg).replace(tactile_present=jnp.zeros((B,), bool))
-    with_slot = setup["forward"](params, obs, x, t).eps
+    with_slot = setup["forward"](params, obs, x, t).prediction
     cfg_none = dataclasses.replace(cfg, modalities=tuple(m for m in MODALITIES if m != "tactile"))
     p = {"params": {k: v for k, v in params["params"].items() if k != "tactile_tokenizer"}}
-    without = jax.jit(lambda p, o, x, t: MLAPolicy(cfg_none).apply(p, o, x, t).eps)(p, obs, x, t)
+    without = jax.jit(lambda p, o, x, t: MLAPolicy(cfg_none).apply(p, o, x, t).prediction)(p, obs, x, t)
     np.testing.assert_allclose(np.asarray(with_slot), np.asarray(without), atol=1e-5)
 
 
@@ -227,7 +228,7 @@ def test_nan_in_absent_modality_is_accepted(setup):
     obs = _observation(cfg).replace(state=jnp.full((B, cfg.state_dim), jnp.nan, jnp.float32), state_present=jnp.zeros((B,), bool))
     validate_observation(obs, cfg)
     out = setup["forward"](setup["params"], obs, *_actions(cfg, 0))
-    assert np.isfinite(np.asarray(out.eps)).all()
+    assert np.isfinite(np.asarray(out.prediction)).all()
 
 
 def test_bad_suffix_and_sampling_args_raise(setup):

@@ -159,9 +159,9 @@ def test_forward_shared_outputs_match_tiled_call():
     tiled_obs = jax.tree.map(lambda a: jnp.concatenate([a] * R), obs)
     copy_major = lambda a: jnp.swapaxes(a, 0, 1).reshape((R * B,) + a.shape[2:])
     full = jax.jit(lambda p, o, x, t: model.apply(p, o, x, t))(params, tiled_obs, copy_major(x), copy_major(t))
-    assert shared.eps.shape == (B, R, cfg.action_horizon, cfg.action_dim)
-    np.testing.assert_allclose(copy_major(shared.eps), full.eps, atol=1e-5)
-    assert np.abs(np.asarray(shared.eps[:, 0] - shared.eps[:, 1])).max() > 1e-4  # copies differ
+    assert shared.prediction.shape == (B, R, cfg.action_horizon, cfg.action_dim)
+    np.testing.assert_allclose(copy_major(shared.prediction), full.prediction, atol=1e-5)
+    assert np.abs(np.asarray(shared.prediction[:, 0] - shared.prediction[:, 1])).max() > 1e-4  # copies differ
     for name in ("image_features", "point_features", "tactile_features", "point_centers", "last_hidden"):
         np.testing.assert_allclose(getattr(shared, name), getattr(full, name)[:B], atol=1e-5, err_msg=name)
     np.testing.assert_array_equal(shared.token_mask, full.token_mask[:B])
@@ -222,3 +222,20 @@ def test_shared_prefix_config_switch_is_validated():
     c.loss.shared_prefix = None  # but lets None through; validate names the key
     with pytest.raises(ValueError, match="config.loss.shared_prefix must be True or False"):
         validate(c)
+
+
+def test_sample_prediction_learns_the_clean_chunk():
+    """prediction_type='sample': an untrained policy (zero last layer, prediction 0) has the diffusion
+    loss mean(a^2) over the valid action elements (hand formula), and the two passes still agree."""
+    config = _config("sft", prediction_type="sample", clip_sample=True, action_horizon=2)
+    config.loss.contrastive_weight = 0.0
+    model = model_config(config)
+    assert model.prediction_type == "sample" and model.clip_sample
+    batch = _padded_batch(model, future=False)
+    modules = objective.build_modules(config, model)
+    params = objective.init_params(modules, jax.random.key(1), batch)
+    _, metrics = jax.jit(lambda p, b, k: objective.compute_losses(modules, p, b, k))(params, batch, jax.random.key(7))
+    a, m = np.asarray(batch.actions), np.asarray(batch.action_mask)
+    want = float((a ** 2 * m[..., None]).sum() / (m.sum() * a.shape[-1]))
+    np.testing.assert_allclose(float(metrics["diffusion"]), want, rtol=1e-5)
+    _compare(config, model, batch)

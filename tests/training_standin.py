@@ -2,7 +2,7 @@
 
 Used by the training tests while (or where) the real policy is unavailable: it has every input
 path the objective relies on (block features per modality, point-token centres, last hidden
-states with a mask, eps at the action slots) at a fraction of the compile time. Its ``forward_shared`` (the objective's default training entry)
+states with a mask, the prediction at the action slots) at a fraction of the compile time. Its ``forward_shared`` (the objective's default training entry)
 simply tiles the batch r times through ``__call__``.
 """
 import flax.linen as nn
@@ -13,7 +13,7 @@ import jax.numpy as jnp
 
 @flax.struct.dataclass
 class StandinOutput:
-    eps: jax.Array
+    prediction: jax.Array
     image_features: jax.Array
     point_features: jax.Array
     tactile_features: jax.Array
@@ -54,17 +54,17 @@ class StandinPolicy(nn.Module):
         tp, ti, a = pc.shape[1], img.shape[1], tac.shape[1]
         h = x.shape[1]
         return StandinOutput(
-            eps=nn.Dense(cfg.action_dim, name="final")(h2[:, -h:]),
+            prediction=nn.Dense(cfg.action_dim, name="final")(h2[:, -h:]),
             image_features=h1[:, tp:tp + ti], point_features=h1[:, :tp],
             tactile_features=h1[:, tp + ti:tp + ti + a], point_centers=centers,
             last_hidden=h2, token_mask=mask)
 
     def forward_shared(self, obs, noisy_actions, timesteps):
-        """noisy_actions: [B, r, H, D], timesteps: [B, r] -> eps [B, r, H, D], the rest copy 0's."""
+        """noisy_actions: [B, r, H, D], timesteps: [B, r] -> prediction [B, r, H, D], the rest copy 0's."""
         b, r = timesteps.shape
         copy_major = lambda x: jnp.swapaxes(x, 0, 1).reshape((r * b,) + x.shape[2:])
         tiled = jax.tree.map(lambda x: jnp.concatenate([x] * r, axis=0), obs)
         out = self(tiled, copy_major(noisy_actions), copy_major(timesteps))
-        eps = jnp.swapaxes(out.eps.reshape((r, b) + out.eps.shape[1:]), 0, 1)
-        return out.replace(eps=eps, **{k: getattr(out, k)[:b] for k in (
+        pred = jnp.swapaxes(out.prediction.reshape((r, b) + out.prediction.shape[1:]), 0, 1)
+        return out.replace(prediction=pred, **{k: getattr(out, k)[:b] for k in (
             "image_features", "point_features", "tactile_features", "point_centers", "last_hidden", "token_mask")})

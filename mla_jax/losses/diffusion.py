@@ -1,7 +1,8 @@
-"""Diffusion objective: epsilon MSE at the noise-token positions, with r noise repeats per sample.
+"""Diffusion objective: the denoiser's MSE at the noise-token positions, with r noise repeats per sample.
 
 The backbone reads the noisy action chunk ``x_t = sqrt(abar_t) a_0 + sqrt(1 - abar_t) eps`` and
-predicts ``eps``. Each sample is seen ``r`` times per step with independent ``(t, eps)`` (the
+predicts ``eps`` (the paper's choice), the clean chunk ``a_0`` or ``v``, as the policy's
+``prediction_type`` says (:func:`diffusion_target`). Each sample is seen ``r`` times per step with independent ``(t, eps)`` (the
 official code's ``repeated_diffusion_steps = 4``). The noise comes as ``r * B`` copy-major rows;
 the objective either runs the r noisy suffixes on one shared prefix pass (the default, see
 ``mla_jax.training.objective``) or tiles the whole batch r times (:func:`tile_batch`).
@@ -13,7 +14,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from mla_jax.model.diffusion import DiffusionSchedule, q_sample
+from mla_jax.model.diffusion import DiffusionSchedule, q_sample, training_target
 
 
 def tile_batch(tree: Any, repeats: int) -> Any:
@@ -51,17 +52,29 @@ def noise_actions(
     return NoisedActions(q_sample(schedule, a0.astype(jnp.float32), t, eps), eps, t)
 
 
-def diffusion_loss(eps_pred: jax.Array, eps: jax.Array, action_mask: jax.Array) -> jax.Array:
-    """Mean squared epsilon error over the valid action steps.
+def diffusion_target(schedule: DiffusionSchedule, actions: jax.Array, noised: NoisedActions, repeats: int,
+                     prediction_type: str = "epsilon") -> jax.Array:
+    """The denoiser's regression target for ``noised`` (from :func:`noise_actions` with ``repeats``).
 
-    eps_pred, eps: f32[B, H, D]; action_mask: bool[B, H] (False past an episode's end).
+    actions: f32[B, H, D] the clean (normalized) chunks -> f32[r*B, H, D], copy-major.
+    """
+    if prediction_type == "epsilon":  # the common case needs no x0 copies
+        return noised.noise
+    a0 = tile_batch(actions.astype(jnp.float32), repeats)
+    return training_target(schedule, a0, noised.noise, noised.timesteps, prediction_type)
+
+
+def diffusion_loss(prediction: jax.Array, target: jax.Array, action_mask: jax.Array) -> jax.Array:
+    """Mean squared error of the denoiser's prediction over the valid action steps.
+
+    prediction, target: f32[B, H, D]; action_mask: bool[B, H] (False past an episode's end).
     Averages over every (valid step, action dim) element; 0 when no step is valid.
     """
-    if eps_pred.shape != eps.shape:
-        raise ValueError(f"eps_pred shape {eps_pred.shape} != eps shape {eps.shape}")
-    if action_mask.shape != eps.shape[:2]:
-        raise ValueError(f"action_mask must be {eps.shape[:2]}, got {action_mask.shape}")
-    err = jnp.square(eps_pred.astype(jnp.float32) - eps.astype(jnp.float32))
+    if prediction.shape != target.shape:
+        raise ValueError(f"prediction shape {prediction.shape} != target shape {target.shape}")
+    if action_mask.shape != target.shape[:2]:
+        raise ValueError(f"action_mask must be {target.shape[:2]}, got {action_mask.shape}")
+    err = jnp.square(prediction.astype(jnp.float32) - target.astype(jnp.float32))
     w = action_mask.astype(jnp.float32)[..., None]
-    count = jnp.sum(w) * eps.shape[-1]
+    count = jnp.sum(w) * target.shape[-1]
     return jnp.sum(err * w) / jnp.maximum(count, 1.0)

@@ -18,6 +18,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, Mapping, Optional
 
+from mla_jax.model.diffusion import PREDICTION_TYPES
 from mla_jax.model.presets import LlamaConfig, preset
 from mla_jax.types import ACTION_DIM_PER_ARM, STATE_DIM_PER_ARM
 
@@ -49,6 +50,8 @@ class MLAConfig:
     num_train_timesteps: int = 100
     num_ddim_steps: int = 4
     beta_schedule: str = "squaredcos_cap_v2"
+    prediction_type: str = "epsilon"
+    clip_sample: bool = False
     modalities: tuple[str, ...] = MODALITIES
     bos_id: int = 1
 
@@ -97,6 +100,10 @@ class MLAConfig:
             raise ValueError(f"MLAConfig.modalities has duplicates: {modalities}")
         if not isinstance(self.bos_id, int) or not 0 <= self.bos_id < self.llama.vocab_size:
             raise ValueError(f"MLAConfig.bos_id={self.bos_id!r} must be an id in [0, {self.llama.vocab_size})")
+        if self.prediction_type not in PREDICTION_TYPES:
+            raise ValueError(f"MLAConfig.prediction_type={self.prediction_type!r}; choose one of {PREDICTION_TYPES}")
+        if not isinstance(self.clip_sample, bool):
+            raise ValueError(f"MLAConfig.clip_sample must be a bool, got {self.clip_sample!r}")
         if not 1 <= self.num_ddim_steps <= self.num_train_timesteps:
             raise ValueError(
                 f"MLAConfig.num_ddim_steps={self.num_ddim_steps} must be in [1, {self.num_train_timesteps}]")

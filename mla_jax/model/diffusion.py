@@ -3,7 +3,7 @@
 Pure functions over a :class:`DiffusionSchedule` of arrays; nothing here knows about Flax.
 
 Conventions (matching diffusers' ``DDPMScheduler`` / ``DDIMScheduler`` and the IDDPM code the
-official MLA implementation uses, with epsilon prediction):
+official MLA implementation uses):
 
 * ``alphas_cumprod[t]`` is the signal fraction ``abar_t`` of timestep ``t`` in ``0..T-1``;
   ``x_t = sqrt(abar_t) x_0 + sqrt(1 - abar_t) eps``.
@@ -16,6 +16,13 @@ official MLA implementation uses, with epsilon prediction):
   ``range(0, T, stride)`` has exactly n elements: identical for n = 4 with T = 100
   ({75, 50, 25, 0}), different for n = 8 (IDDPM strides by 13, diffusers by 12).
   ``ddim_timesteps(..., spacing='iddpm')`` reproduces the official code's choice.
+* The denoiser's output is one of diffusers' ``prediction_type`` s: ``'epsilon'`` (the noise, the
+  official code's choice), ``'sample'`` (the clean actions ``x_0``) or ``'v_prediction'``
+  (``v = sqrt(abar) eps - sqrt(1 - abar) x_0``). :func:`split_prediction` turns any of them into
+  the pair ``(x_0, eps)`` the samplers use; ``clip_sample`` clips ``x_0`` to [-1, 1] (actions are
+  normalized to that range) and, as diffusers does, leaves the ``eps`` taken from the raw output.
+  With n = 4 steps an epsilon denoiser's errors at t = 75 and 25 are divided by ``sqrt(abar)``
+  on their way into ``x_0``; a sample denoiser's are not, which is why the rig's policies use it.
 """
 from __future__ import annotations
 
@@ -30,6 +37,7 @@ import numpy as np
 BETA_SCHEDULES = ("squaredcos_cap_v2", "linear")
 SAMPLE_METHODS = ("ddim", "ddpm")
 TIMESTEP_SPACINGS = ("leading", "iddpm")
+PREDICTION_TYPES = ("epsilon", "sample", "v_prediction")
 
 
 @flax.struct.dataclass
@@ -159,51 +167,96 @@ def _previous_timesteps(ts: np.ndarray) -> np.ndarray:
 
 def predict_x0(schedule: DiffusionSchedule, x_t: jax.Array, eps: jax.Array, t: jax.Array) -> jax.Array:
     """x0 implied by an epsilon prediction at timestep t (i32[] or i32[B])."""
+    return split_prediction(schedule, x_t, eps, t, "epsilon")[0]
+
+
+def check_prediction_type(prediction_type: str) -> None:
+    if prediction_type not in PREDICTION_TYPES:
+        raise ValueError(f"prediction_type must be one of {PREDICTION_TYPES}, got {prediction_type!r}")
+
+
+def split_prediction(schedule: DiffusionSchedule, x_t: jax.Array, output: jax.Array, t: jax.Array,
+                     prediction_type: str = "epsilon", clip_sample: bool = False) -> tuple[jax.Array, jax.Array]:
+    """``(x0, eps)`` implied by a denoiser output at timestep t (i32[] or i32[B]); x_t, output: f32[B, ...].
+
+    ``clip_sample`` clips x0 to [-1, 1] after eps is taken from the raw output (diffusers' DDIM with
+    ``use_clipped_model_output=False``).
+    """
+    check_prediction_type(prediction_type)
     a_t = _broadcast_like(_alpha_cumprod_at(schedule, t), x_t)
-    return (x_t - jnp.sqrt(1.0 - a_t) * eps) / jnp.sqrt(a_t)
+    sa, sb = jnp.sqrt(a_t), jnp.sqrt(1.0 - a_t)
+    if prediction_type == "epsilon":
+        eps, x0 = output, (x_t - sb * output) / sa
+    elif prediction_type == "sample":
+        x0, eps = output, (x_t - sa * output) / sb
+    else:
+        x0, eps = sa * x_t - sb * output, sa * output + sb * x_t
+    if clip_sample:
+        x0 = jnp.clip(x0, -1.0, 1.0)
+    return x0, eps
 
 
-def ddim_step(schedule: DiffusionSchedule, x_t: jax.Array, eps: jax.Array, t: jax.Array,
-              t_prev: jax.Array) -> jax.Array:
-    """Deterministic DDIM update (eta = 0, no clipping). x_t, eps: f32[B, ...]; t, t_prev: i32[] or i32[B]."""
+def training_target(schedule: DiffusionSchedule, x0: jax.Array, eps: jax.Array, t: jax.Array,
+                    prediction_type: str = "epsilon") -> jax.Array:
+    """What the denoiser learns to output for ``x_t = q_sample(x0, t, eps)``. x0, eps: f32[B, ...]; t: i32[B]."""
+    check_prediction_type(prediction_type)
+    if prediction_type == "epsilon":
+        return eps
+    if prediction_type == "sample":
+        return x0
+    a = _broadcast_like(schedule.sqrt_alphas_cumprod[t], x0)
+    s = _broadcast_like(schedule.sqrt_one_minus_alphas_cumprod[t], x0)
+    return a * eps - s * x0
+
+
+def ddim_step(schedule: DiffusionSchedule, x_t: jax.Array, output: jax.Array, t: jax.Array,
+              t_prev: jax.Array, prediction_type: str = "epsilon", clip_sample: bool = False) -> jax.Array:
+    """Deterministic DDIM update (eta = 0). x_t, output: f32[B, ...]; t, t_prev: i32[] or i32[B].
+
+    ``output`` is the denoiser's prediction of kind ``prediction_type`` (see :func:`split_prediction`).
+    """
     a_prev = _broadcast_like(_alpha_cumprod_at(schedule, t_prev), x_t)
-    x0 = predict_x0(schedule, x_t, eps, t)
+    x0, eps = split_prediction(schedule, x_t, output, t, prediction_type, clip_sample)
     return jnp.sqrt(a_prev) * x0 + jnp.sqrt(1.0 - a_prev) * eps
 
 
-def ddpm_posterior(schedule: DiffusionSchedule, x_t: jax.Array, eps: jax.Array, t: jax.Array,
-                   t_prev: jax.Array | None = None) -> tuple[jax.Array, jax.Array]:
+def ddpm_posterior(schedule: DiffusionSchedule, x_t: jax.Array, output: jax.Array, t: jax.Array,
+                   t_prev: jax.Array | None = None, prediction_type: str = "epsilon",
+                   clip_sample: bool = False) -> tuple[jax.Array, jax.Array]:
     """Mean and fixed-small variance of q(x_{t_prev} | x_t, x0_hat); t_prev defaults to t - 1.
 
-    Returns (mean f32[B, ...], variance broadcastable to x_t). The variance is 0 at t = 0, where
-    the reverse step adds no noise (diffusers and IDDPM alike).
+    ``output`` is the denoiser's prediction of kind ``prediction_type``. Returns (mean f32[B, ...],
+    variance broadcastable to x_t). The variance is 0 at t = 0, where the reverse step adds no
+    noise (diffusers and IDDPM alike).
     """
     t = jnp.asarray(t, jnp.int32)
     t_prev = t - 1 if t_prev is None else jnp.asarray(t_prev, jnp.int32)
     a_t = _broadcast_like(_alpha_cumprod_at(schedule, t), x_t)
     a_prev = _broadcast_like(_alpha_cumprod_at(schedule, t_prev), x_t)
     beta = 1.0 - a_t / a_prev
-    x0 = predict_x0(schedule, x_t, eps, t)
+    x0, _ = split_prediction(schedule, x_t, output, t, prediction_type, clip_sample)
     mean = (jnp.sqrt(a_prev) * beta / (1.0 - a_t)) * x0 + (jnp.sqrt(1.0 - beta) * (1.0 - a_prev) / (1.0 - a_t)) * x_t
     var = jnp.maximum((1.0 - a_prev) / (1.0 - a_t) * beta, 1e-20)
     var = jnp.where(_broadcast_like(t, x_t) > 0, var, 0.0)
     return mean, var
 
 
-def ddpm_step(schedule: DiffusionSchedule, x_t: jax.Array, eps: jax.Array, t: jax.Array, noise: jax.Array,
-              t_prev: jax.Array | None = None) -> jax.Array:
+def ddpm_step(schedule: DiffusionSchedule, x_t: jax.Array, output: jax.Array, t: jax.Array, noise: jax.Array,
+              t_prev: jax.Array | None = None, prediction_type: str = "epsilon",
+              clip_sample: bool = False) -> jax.Array:
     """Ancestral DDPM update with the fixed-small posterior variance; noise: f32 like x_t."""
-    mean, var = ddpm_posterior(schedule, x_t, eps, t, t_prev)
+    mean, var = ddpm_posterior(schedule, x_t, output, t, t_prev, prediction_type, clip_sample)
     return mean + jnp.sqrt(var) * noise
 
 
 def sample(denoise_fn: Callable[[jax.Array, jax.Array], jax.Array], schedule: DiffusionSchedule,
            x_T: jax.Array, num_steps: int, method: str = "ddim", rng: jax.Array | None = None,
-           spacing: str = "leading") -> jax.Array:
+           spacing: str = "leading", prediction_type: str = "epsilon", clip_sample: bool = False) -> jax.Array:
     """Runs the reverse process from x_T: f32[B, ...] over ``ddim_timesteps(T, num_steps, spacing)``.
 
-    ``denoise_fn(x_t f32[B, ...], t i32[B]) -> eps f32[B, ...]`` must be traceable. The loop is a
-    ``lax.scan`` over the static timestep list; ``num_steps``, ``method`` and ``spacing`` are static.
+    ``denoise_fn(x_t f32[B, ...], t i32[B]) -> f32[B, ...]`` (a prediction of kind
+    ``prediction_type``) must be traceable. The loop is a ``lax.scan`` over the static timestep
+    list; ``num_steps``, ``method``, ``spacing``, ``prediction_type`` and ``clip_sample`` are static.
     DDPM needs ``rng`` (fresh noise per step); with ``num_steps < T`` it is the respaced ancestral
     sampler (each step's posterior spans t -> next timestep).
     """
@@ -211,18 +264,20 @@ def sample(denoise_fn: Callable[[jax.Array, jax.Array], jax.Array], schedule: Di
         raise ValueError(f"method must be one of {SAMPLE_METHODS}, got {method!r}")
     if method == "ddpm" and rng is None:
         raise ValueError("method='ddpm' needs an rng for the per-step noise")
+    check_prediction_type(prediction_type)
     ts = ddim_timesteps(schedule.num_train_steps, num_steps, spacing)
     ts_prev = _previous_timesteps(ts)
     batch = x_T.shape[0]
     keys = jax.random.split(rng, num_steps) if rng is not None else jnp.zeros((num_steps, 2), jnp.uint32)
+    kind = dict(prediction_type=prediction_type, clip_sample=clip_sample)
 
     def body(x, inputs):
         t, t_prev, key = inputs
-        eps = denoise_fn(x, jnp.full((batch,), t, jnp.int32))
+        output = denoise_fn(x, jnp.full((batch,), t, jnp.int32))
         if method == "ddim":
-            x = ddim_step(schedule, x, eps, t, t_prev)
+            x = ddim_step(schedule, x, output, t, t_prev, **kind)
         else:
-            x = ddpm_step(schedule, x, eps, t, jax.random.normal(key, x.shape, x.dtype), t_prev)
+            x = ddpm_step(schedule, x, output, t, jax.random.normal(key, x.shape, x.dtype), t_prev, **kind)
         return x, None
 
     x, _ = jax.lax.scan(body, x_T, (jnp.asarray(ts), jnp.asarray(ts_prev), keys))

@@ -14,8 +14,8 @@ Sequence (static layout, see :func:`token_layout`)::
   sample's output does not depend on how much padding its batch needed. Training and sampling
   use the same rule: the suffix starts at the number of real prefix tokens, which the sampler
   reads back from the prefix KV cache's mask.
-* The noise prediction is read at the x positions themselves (the official code's readout):
-  ``eps = final_layer(last_hidden[x slots])``.
+* The denoiser's prediction (the noise by default, see ``MLAConfig.prediction_type``) is read at
+  the x positions themselves (the official code's readout): ``final_layer(last_hidden[x slots])``.
 
 Training sees each sample with r noisy suffixes (the diffusion repeats). The prefix, nearly all
 of the sequence, cannot see the suffix (causal attention, the suffix comes last), so
@@ -54,11 +54,12 @@ _EMBED_INIT = nn.initializers.normal(stddev=0.02)
 
 @flax.struct.dataclass
 class PolicyOutput:
-    """eps: f32[B, H, D]; image/point/tactile_features: f32[B, Ti|Tp|A, d] from the backbone's
+    """prediction: f32[B, H, D] the denoiser's output (the noise, the clean actions or v, as
+    ``MLAConfig.prediction_type`` says); image/point/tactile_features: f32[B, Ti|Tp|A, d] from the backbone's
     ``block_hidden`` (the contrastive block); point_centers: f32[B, Tp, 3]; last_hidden:
     f32[B, T, d] (after the final norm, for the future decoders); token_mask: bool[B, T]."""
 
-    eps: jax.Array
+    prediction: jax.Array
     image_features: jax.Array
     point_features: jax.Array
     tactile_features: jax.Array
@@ -237,9 +238,9 @@ class TimestepEmbedder(nn.Module):
 
 
 class FinalLayer(nn.Module):
-    """hidden: f32[B, H, d] -> eps f32[B, H, D]: RMSNorm(1e-6) -> Linear -> GELU(tanh) -> Linear.
+    """hidden: f32[B, H, d] -> f32[B, H, D] (the prediction): RMSNorm(1e-6) -> Linear -> GELU(tanh) -> Linear.
 
-    The last Linear starts at zero, so an untrained policy predicts eps = 0 (DiT / official code).
+    The last Linear starts at zero, so an untrained policy predicts 0 (DiT / official code).
     """
 
     d_model: int
@@ -364,7 +365,7 @@ class MLAPolicy(nn.Module):
 
         a0, a1 = layout["actions"]
         return PolicyOutput(
-            eps=self.final_layer(out.last_hidden[:, a0:a1]),
+            prediction=self.final_layer(out.last_hidden[:, a0:a1]),
             image_features=block("image"),
             point_features=block("point_cloud"),
             tactile_features=block("tactile"),
@@ -416,7 +417,7 @@ class MLAPolicy(nn.Module):
             return pre.block_hidden[:, start_:stop]
 
         return PolicyOutput(
-            eps=self.final_layer(hidden[:, :, 1:]),
+            prediction=self.final_layer(hidden[:, :, 1:]),
             image_features=block("image"),
             point_features=block("point_cloud"),
             tactile_features=block("tactile"),
@@ -476,7 +477,8 @@ def _sample_cached(model, params, observation, rng, num_steps, method):
     def denoise(x, t):
         return model.apply(params, cache, x, t, method=MLAPolicy.denoise_suffix)
 
-    return diffusion.sample(denoise, schedule, x_T, num_steps, method, step_rng)
+    return diffusion.sample(denoise, schedule, x_T, num_steps, method, step_rng,
+                            prediction_type=cfg.prediction_type, clip_sample=cfg.clip_sample)
 
 
 @functools.partial(jax.jit, static_argnames=("model", "num_steps", "method"))
@@ -486,9 +488,10 @@ def _sample_uncached(model, params, observation, rng, num_steps, method):
     x_T, step_rng = _initial_noise(cfg, rng, observation.image.shape[0])
 
     def denoise(x, t):
-        return model.apply(params, observation, x, t).eps
+        return model.apply(params, observation, x, t).prediction
 
-    return diffusion.sample(denoise, schedule, x_T, num_steps, method, step_rng)
+    return diffusion.sample(denoise, schedule, x_T, num_steps, method, step_rng,
+                            prediction_type=cfg.prediction_type, clip_sample=cfg.clip_sample)
 
 
 def sample_actions(model: MLAPolicy, params, observation: Observation, rng: jax.Array, num_steps: int = 4,

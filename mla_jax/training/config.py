@@ -53,6 +53,10 @@ def default_config(stage: str) -> ml_collections.ConfigDict:
     # modality but keeps its slots) this removes the slots and their tokenizer.
     c.model.modalities = ()
     c.model.feature_block = 0  # 0: the preset's contrastive block
+    # What the denoiser outputs: 'epsilon' (the paper's), 'sample' (the clean chunk; far more precise
+    # with n = 4 DDIM steps on the rig, see README) or 'v_prediction'; clip_sample clips the x0 estimate to [-1, 1].
+    c.model.prediction_type = "epsilon"
+    c.model.clip_sample = False
 
     c.inputs = STAGE_INPUTS[stage]
 
@@ -139,6 +143,8 @@ def model_config(config: ml_collections.ConfigDict) -> MLAConfig:
     extra = {"state_dim": int(m.state_dim)} if m.get("state_dim") else {}
     if m.get("modalities"):
         extra["modalities"] = tuple(m.modalities)
+    extra["prediction_type"] = str(m.get("prediction_type", "epsilon"))
+    extra["clip_sample"] = bool(m.get("clip_sample", False))
     return mla_config(m.preset, llama_overrides=llama, num_arms=int(m.num_arms),
                       action_horizon=int(m.action_horizon), **extra)
 

@@ -118,14 +118,14 @@ def compute_losses(modules: TrainModules, params: dict, batch: Batch, rng: jax.A
 
         out = modules.policy.apply({"params": params["policy"]}, obs, per_sample(noised.noisy_actions),
                                    per_sample(noised.timesteps), method="forward_shared")
-        eps = jnp.swapaxes(out.eps, 0, 1).reshape(noised.noise.shape)  # back to copy-major rows
+        pred = jnp.swapaxes(out.prediction, 0, 1).reshape(noised.noise.shape)  # back to copy-major rows
     else:
         out = _apply(modules.policy, params["policy"], diffusion_lib.tile_batch(obs, r),
                      noised.noisy_actions, noised.timesteps)
-        eps = out.eps
+        pred = out.prediction
     # Below, out's observation fields have B rows (shared) or r * B copy-major rows (tiled): [:b] is copy 0.
-    l_diff = diffusion_lib.diffusion_loss(
-        eps, noised.noise, diffusion_lib.tile_batch(batch.action_mask, r))
+    target = diffusion_lib.diffusion_target(modules.schedule, batch.actions, noised, r, model.prediction_type)
+    l_diff = diffusion_lib.diffusion_loss(pred, target, diffusion_lib.tile_batch(batch.action_mask, r))
     metrics = {"diffusion": l_diff}
     total = cfg.loss.diffusion_weight * l_diff
 
