@@ -27,6 +27,7 @@ is 'keyframe'), else 'chunks'.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import pathlib
 import sys
 import time
@@ -51,6 +52,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--batch", type=int, default=8, help="environments simulated at once")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--ddim-steps", type=int, default=None, help="default: the checkpoint's num_ddim_steps")
+    p.add_argument("--no-ema", action="store_true",
+                   help="run the trained weights even when the checkpoint holds their moving average")
+    p.add_argument("--timestep-spacing", choices=("leading", "trailing", "iddpm"), default=None,
+                   help="DDIM timesteps (default: the checkpoint's timestep_spacing)")
     p.add_argument("--execute-steps", type=int, default=None,
                    help="actions of each predicted chunk executed per policy call (default: the checkpoint's)")
     p.add_argument("--execution", choices=rollout.EXECUTION_MODES, default=None,
@@ -84,10 +89,12 @@ def parse_args(argv=None) -> argparse.Namespace:
     return args
 
 
-def load_bundle(checkpoint: pathlib.Path, task_name: str) -> rollout.PolicyBundle:
+def load_bundle(checkpoint: pathlib.Path, task_name: str, ema: bool = True) -> rollout.PolicyBundle:
     from mla_jax.training.checkpoints import load_policy_checkpoint
 
-    ckpt = load_policy_checkpoint(checkpoint)
+    ckpt = load_policy_checkpoint(checkpoint, ema=ema)
+    if ckpt.ema:
+        print(f"{checkpoint}: running the moving average of the weights (--no-ema for the raw ones)", file=sys.stderr)
     stats = ckpt.statistics
     if ckpt.tokenizer is None:
         raise ValueError(f"checkpoint {checkpoint} carries no text tokenizer")
@@ -117,11 +124,14 @@ def controller_for(args, task, env, batch: int) -> tuple[rollout.Controller, str
     """The task's controller and its execution mode ('chunks' or 'keyframes')."""
     if args.expert:
         return rollout.expert_controller(env), "chunks"
-    bundle = load_bundle(args.checkpoint, task.name)
+    bundle = load_bundle(args.checkpoint, task.name, ema=not args.no_ema)
     if bundle.config.num_arms != env.num_arms:
         raise ValueError(
             f"checkpoint model has num_arms={bundle.config.num_arms}, task {task.name!r} has {env.num_arms}"
         )
+    if args.timestep_spacing:
+        bundle = dataclasses.replace(bundle, config=dataclasses.replace(bundle.config,
+                                                                        timestep_spacing=args.timestep_spacing))
     steps = args.ddim_steps or bundle.config.num_ddim_steps
     execution = rollout.resolve_execution(args.execution, bundle.action_source)
     if execution == "chunks":

@@ -19,6 +19,8 @@ EVAL_BATCH=${EVAL_BATCH:-25}
 # The denoiser's output: 'sample' (the clean chunk, clipped to [-1, 1]) scored 48% where 'epsilon',
 # the paper's, scored 12% on the same data and budget (README, "Which diffusion target").
 PREDICTION=${PREDICTION:-sample}
+# DDIM timesteps: 'trailing' ({99, 74, 49, 24}) lifted that to 62%; an epsilon denoiser needs 'leading'.
+SPACING=${SPACING:-$([ "$PREDICTION" = epsilon ] && echo leading || echo trailing)}
 DEMOS=${DEMOS:-runs/ladder/demos}
 OUT=${OUT:-runs/ladder/${RUNG}_${TASK}}
 
@@ -31,7 +33,8 @@ common=(--config.workdir="$OUT/train" --config.steps="$STEPS" --config.batch_siz
         --config.save_every=500 --config.log_every=50 --config.optimizer.warmup_steps=100
         --config.data.dataset_dirs="$data" --config.data.action_source=recorded --config.data.anchors=all
         --config.model.action_horizon="$HORIZON" --config.model.prediction_type="$PREDICTION"
-        --config.model.clip_sample="$([ "$PREDICTION" = epsilon ] && echo False || echo True)")
+        --config.model.clip_sample="$([ "$PREDICTION" = epsilon ] && echo False || echo True)"
+        --config.model.timestep_spacing="$SPACING")
 # (importing MuJoCo may print a notice first: the answer is the last line)
 arms=$(python -c "from mla_jax.sim.tasks import get_task; print(get_task('$TASK').num_arms)" 2>/dev/null | tail -n 1)
 case "$RUNG" in

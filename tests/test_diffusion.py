@@ -52,6 +52,14 @@ def test_ddim_timesteps_equal_diffusers_leading():
         dif.ddim_timesteps(100, 0)
 
 
+def test_ddim_timesteps_equal_diffusers_trailing():
+    for n in (1, 3, 4, 8, 10):
+        ref = _ddim_ref(timestep_spacing="trailing")
+        ref.set_timesteps(n)
+        np.testing.assert_array_equal(dif.ddim_timesteps(100, n, "trailing"), ref.timesteps.numpy())
+    np.testing.assert_array_equal(dif.ddim_timesteps(100, 4, "trailing"), [99, 74, 49, 24])
+
+
 def test_q_sample_closed_form():
     sched = dif.make_schedule(100)
     rng = np.random.default_rng(0)
@@ -91,17 +99,17 @@ def test_ddim_loop_equals_diffusers_loop():
 
 
 @pytest.mark.parametrize("prediction_type", ["sample", "v_prediction", "epsilon"])
-@pytest.mark.parametrize("clip_sample", [False, True])
-def test_ddim_loop_equals_diffusers_for_each_prediction_type(prediction_type, clip_sample):
+@pytest.mark.parametrize("clip_sample, spacing", [(False, "leading"), (True, "leading"), (True, "trailing")])
+def test_ddim_loop_equals_diffusers_for_each_prediction_type(prediction_type, clip_sample, spacing):
     sched = dif.make_schedule(100)
     x_T = np.random.default_rng(2).normal(size=(3, 2, 7)).astype(np.float32) * 1.5
 
     def denoise(x, t):  # outputs big enough that clipping x0 to [-1, 1] changes the chain
         return 0.3 * x + jnp.sin(t.astype(jnp.float32))[:, None, None]
 
-    got = jax.jit(lambda x: dif.sample(denoise, sched, x, 4, "ddim", prediction_type=prediction_type,
+    got = jax.jit(lambda x: dif.sample(denoise, sched, x, 4, "ddim", spacing=spacing, prediction_type=prediction_type,
                                        clip_sample=clip_sample))(x_T)
-    ref = diffusers.DDIMScheduler(num_train_timesteps=100, beta_schedule="squaredcos_cap_v2",
+    ref = diffusers.DDIMScheduler(num_train_timesteps=100, beta_schedule="squaredcos_cap_v2", timestep_spacing=spacing,
                                   clip_sample=clip_sample, prediction_type=prediction_type)
     ref.set_timesteps(4)
     x = torch.from_numpy(x_T)

@@ -131,6 +131,42 @@ def test_resume_matches_uninterrupted_run(tmp_path):
     assert cfg_json["train"]["stage"] == "pretrain" and cfg_json["model"]["image_size"] == 28
 
 
+def test_ema_decay_warmup_hand_formula():
+    from mla_jax.training.state import ema_decay_at, update_ema
+
+    got = np.asarray(ema_decay_at(jnp.array([0, 1, 20, 460, 10**6]), 0.999))
+    np.testing.assert_allclose(got, [0.0, 1 - 2 ** -0.75, 1 - 21 ** -0.75, 1 - 461 ** -0.75, 0.999], rtol=1e-6)
+    out = update_ema({"w": jnp.array([1.0, 2.0])}, {"w": jnp.array([3.0, 6.0])}, jnp.float32(0.25))
+    np.testing.assert_allclose(out["w"], [0.25 * 1 + 0.75 * 3, 0.25 * 2 + 0.75 * 6])
+
+
+def test_ema_of_weights_resumes_and_is_what_inference_loads(tmp_path):
+    cfg = lambda d: tiny_config("pretrain", tmp_path / d, **{"optimizer.ema_decay": 0.9})
+    full = run(cfg("full"))
+    part = run(cfg("part"), stop_after=2)
+    rest = run(cfg("part"))
+    ema, params = full["state"].ema_params, full["state"].params
+    # the average is restored on resume, so an interrupted run averages the same weights
+    for a, b in zip(jax.tree.leaves(ema), jax.tree.leaves(rest["state"].ema_params)):
+        np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-7)
+    # it lags the trained weights (decays 0, 0.41, 0.56, 0.65 over the 4 steps)
+    gap = max(float(np.abs(np.asarray(a) - np.asarray(b)).max()) for a, b in zip(jax.tree.leaves(ema), jax.tree.leaves(params)))
+    assert gap > 1e-5
+    loaded = checkpoints.load_policy_checkpoint(tmp_path / "full")
+    assert loaded.ema
+    for a, b in zip(jax.tree.leaves(loaded.params["params"]), jax.tree.leaves(ema["policy"])):
+        np.testing.assert_allclose(a, b, rtol=1e-6)
+    raw = checkpoints.load_policy_checkpoint(tmp_path / "full", ema=False)
+    assert not raw.ema
+    for a, b in zip(jax.tree.leaves(raw.params["params"]), jax.tree.leaves(params["policy"])):
+        np.testing.assert_allclose(a, b, rtol=1e-6)
+    # a run without the average keeps and saves none
+    plain = run(tiny_config("pretrain", tmp_path / "plain", steps=2))
+    assert plain["state"].ema_params is None and not checkpoints.load_policy_checkpoint(tmp_path / "plain").ema
+    with pytest.raises(ValueError, match="ema_decay"):
+        validate(tiny_config("pretrain", tmp_path / "bad", **{"optimizer.ema_decay": 1.0}))
+
+
 def test_stage_chaining_pretrain_sft_post(tmp_path):
     pre = run(tiny_config("pretrain", tmp_path / "pre", steps=2))
     sft = run(tiny_config("sft", tmp_path / "sft", steps=2, init_from=str(tmp_path / "pre")))

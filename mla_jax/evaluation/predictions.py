@@ -80,11 +80,9 @@ def load_post_checkpoint(path) -> PostCheckpoint:
     from mla_jax.training import checkpoints as ckpt_lib
     from mla_jax.training.objective import build_modules
 
-    out, step = ckpt_lib.read_checkpoint(path)
-    meta = out["meta"]
+    params, meta, step, _ = ckpt_lib.read_weights(path)
     saved = meta["train_config"]
     stage = saved.get("stage", "?")
-    params = out["params"]
     where = f"{pathlib.Path(path)} (step {step})"
     if stage != "post":
         raise NotPostTrainedError(

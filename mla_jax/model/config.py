@@ -18,7 +18,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, Mapping, Optional
 
-from mla_jax.model.diffusion import PREDICTION_TYPES
+from mla_jax.model.diffusion import PREDICTION_TYPES, TIMESTEP_SPACINGS
 from mla_jax.model.presets import LlamaConfig, preset
 from mla_jax.types import ACTION_DIM_PER_ARM, STATE_DIM_PER_ARM
 
@@ -52,6 +52,7 @@ class MLAConfig:
     beta_schedule: str = "squaredcos_cap_v2"
     prediction_type: str = "epsilon"
     clip_sample: bool = False
+    timestep_spacing: str = "leading"
     modalities: tuple[str, ...] = MODALITIES
     bos_id: int = 1
 
@@ -102,6 +103,8 @@ class MLAConfig:
             raise ValueError(f"MLAConfig.bos_id={self.bos_id!r} must be an id in [0, {self.llama.vocab_size})")
         if self.prediction_type not in PREDICTION_TYPES:
             raise ValueError(f"MLAConfig.prediction_type={self.prediction_type!r}; choose one of {PREDICTION_TYPES}")
+        if self.timestep_spacing not in TIMESTEP_SPACINGS:
+            raise ValueError(f"MLAConfig.timestep_spacing={self.timestep_spacing!r}; choose one of {TIMESTEP_SPACINGS}")
         if not isinstance(self.clip_sample, bool):
             raise ValueError(f"MLAConfig.clip_sample must be a bool, got {self.clip_sample!r}")
         if not 1 <= self.num_ddim_steps <= self.num_train_timesteps:

@@ -15,7 +15,11 @@ official MLA implementation uses):
   numbers for this spacing). IDDPM's ``ddim{n}`` respacing instead picks the stride whose
   ``range(0, T, stride)`` has exactly n elements: identical for n = 4 with T = 100
   ({75, 50, 25, 0}), different for n = 8 (IDDPM strides by 13, diffusers by 12).
-  ``ddim_timesteps(..., spacing='iddpm')`` reproduces the official code's choice.
+  ``ddim_timesteps(..., spacing='iddpm')`` reproduces the official code's choice. ``'trailing'``
+  (diffusers' ``round(arange(T, 0, -T / n)) - 1``, {99, 74, 49, 24} for n = 4) starts at the last
+  training timestep, where x_t is nearly pure noise as the sampler's start assumes; "leading"
+  starts at t = 75, whose abar is still 0.15 (Lin et al. 2024, "Common Diffusion Noise Schedules
+  and Sample Steps are Flawed").
 * The denoiser's output is one of diffusers' ``prediction_type`` s: ``'epsilon'`` (the noise, the
   official code's choice), ``'sample'`` (the clean actions ``x_0``) or ``'v_prediction'``
   (``v = sqrt(abar) eps - sqrt(1 - abar) x_0``). :func:`split_prediction` turns any of them into
@@ -36,7 +40,7 @@ import numpy as np
 
 BETA_SCHEDULES = ("squaredcos_cap_v2", "linear")
 SAMPLE_METHODS = ("ddim", "ddpm")
-TIMESTEP_SPACINGS = ("leading", "iddpm")
+TIMESTEP_SPACINGS = ("leading", "trailing", "iddpm")
 PREDICTION_TYPES = ("epsilon", "sample", "v_prediction")
 
 
@@ -148,6 +152,8 @@ def ddim_timesteps(num_train_steps: int, num_steps: int, spacing: str = "leading
         raise ValueError(f"num_steps must be in [1, {num_train_steps}], got {num_steps}")
     if spacing == "leading":
         ts = np.arange(num_steps) * (num_train_steps // num_steps)
+    elif spacing == "trailing":
+        ts = (np.round(np.arange(num_train_steps, 0, -num_train_steps / num_steps)) - 1)[::-1]
     elif spacing == "iddpm":
         # IDDPM's space_timesteps("ddim{n}"): the smallest stride giving exactly n steps.
         for stride in range(1, num_train_steps + 1):

@@ -477,7 +477,7 @@ def _sample_cached(model, params, observation, rng, num_steps, method):
     def denoise(x, t):
         return model.apply(params, cache, x, t, method=MLAPolicy.denoise_suffix)
 
-    return diffusion.sample(denoise, schedule, x_T, num_steps, method, step_rng,
+    return diffusion.sample(denoise, schedule, x_T, num_steps, method, step_rng, spacing=cfg.timestep_spacing,
                             prediction_type=cfg.prediction_type, clip_sample=cfg.clip_sample)
 
 
@@ -490,7 +490,7 @@ def _sample_uncached(model, params, observation, rng, num_steps, method):
     def denoise(x, t):
         return model.apply(params, observation, x, t).prediction
 
-    return diffusion.sample(denoise, schedule, x_T, num_steps, method, step_rng,
+    return diffusion.sample(denoise, schedule, x_T, num_steps, method, step_rng, spacing=cfg.timestep_spacing,
                             prediction_type=cfg.prediction_type, clip_sample=cfg.clip_sample)
 
 

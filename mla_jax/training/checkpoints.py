@@ -1,9 +1,11 @@
 """Orbax checkpoints of a training run, self-describing for the evaluator.
 
-A workdir holds ``checkpoints/<step>/`` with three items:
+A workdir holds ``checkpoints/<step>/`` with these items:
 
 * ``params``: ``{'policy': ..., 'heads': ..., 'decoders': ...}`` (what inference needs is ``policy``);
 * ``train``: the rest of the train state (``step``, ``opt_state``, ``rng``) for resuming;
+* ``ema`` (runs with ``config.optimizer.ema_decay > 0``): the moving average of ``params``, the
+  weights inference loads when present;
 * ``meta`` (JSON): the training config, the model config, the dataset statistics, the text
   tokenizer, and the number of batches the run has consumed (the data position to resume at).
 
@@ -24,6 +26,12 @@ import orbax.checkpoint as ocp
 from mla_jax.model.config import MLAConfig
 
 META_VERSION = 1
+ITEMS = ("params", "train", "meta", "ema")
+
+
+def has_item(step_dir, name: str) -> bool:
+    """Whether a saved step folder holds the item ``name`` (``ema`` exists only for EMA runs)."""
+    return (pathlib.Path(step_dir) / name).is_dir()
 
 
 def serialize_tokenizer(tokenizer) -> Optional[dict]:
@@ -69,7 +77,7 @@ class Checkpointer:
         options = ocp.CheckpointManagerOptions(
             max_to_keep=keep, create=True, enable_async_checkpointing=async_save)
         self.manager = ocp.CheckpointManager(
-            self.workdir / "checkpoints", options=options, item_names=("params", "train", "meta"))
+            self.workdir / "checkpoints", options=options, item_names=ITEMS)
 
     def latest_step(self) -> Optional[int]:
         return self.manager.latest_step()
@@ -77,21 +85,30 @@ class Checkpointer:
     def save(self, step: int, state, meta: dict, *, force: bool = False) -> bool:
         train = {"step": state.step, "opt_state": state.opt_state, "rng": state.rng}
         meta = dict(meta, version=META_VERSION, step=int(step))
-        return self.manager.save(step, args=ocp.args.Composite(
-            params=ocp.args.StandardSave(state.params),
-            train=ocp.args.StandardSave(train),
-            meta=ocp.args.JsonSave(meta)), force=force)
+        items = dict(params=ocp.args.StandardSave(state.params), train=ocp.args.StandardSave(train),
+                     meta=ocp.args.JsonSave(meta))
+        if state.ema_params is not None:
+            items["ema"] = ocp.args.StandardSave(state.ema_params)
+        return self.manager.save(step, args=ocp.args.Composite(**items), force=force)
 
     def restore(self, step: int, abstract_state):
         """-> (state, meta); ``abstract_state`` gives the tree structure, shapes and shardings."""
         train = {"step": abstract_state.step, "opt_state": abstract_state.opt_state,
                  "rng": abstract_state.rng}
-        out = self.manager.restore(step, args=ocp.args.Composite(
-            params=ocp.args.StandardRestore(abstract_state.params),
-            train=ocp.args.StandardRestore(train),
-            meta=ocp.args.JsonRestore()))
+        items = dict(params=ocp.args.StandardRestore(abstract_state.params),
+                     train=ocp.args.StandardRestore(train), meta=ocp.args.JsonRestore())
+        want_ema = abstract_state.ema_params is not None
+        has_ema = has_item(self.workdir / "checkpoints" / str(step), "ema")
+        if want_ema and has_ema:
+            items["ema"] = ocp.args.StandardRestore(abstract_state.ema_params)
+        out = self.manager.restore(step, args=ocp.args.Composite(**items))
+        ema = None
+        if want_ema:
+            # a run that turns the average on when resuming starts it at the restored weights
+            ema = out["ema"] if has_ema else jax.tree.map(lambda x: x.copy(), out["params"])
         state = abstract_state.replace(params=out["params"], step=out["train"]["step"],
-                                       opt_state=out["train"]["opt_state"], rng=out["train"]["rng"])
+                                       opt_state=out["train"]["opt_state"], rng=out["train"]["rng"],
+                                       ema_params=ema)
         return state, out["meta"]
 
     def write_readable(self, meta: dict) -> None:
@@ -140,12 +157,22 @@ def _resolve(path) -> tuple[pathlib.Path, int]:
 def read_checkpoint(path, *, items=("params", "meta")) -> tuple[dict, int]:
     """Restores the named items of the latest (or the given) step without a target structure."""
     root, step = _resolve(path)
-    with ocp.CheckpointManager(root, item_names=("params", "train", "meta"),
+    with ocp.CheckpointManager(root, item_names=ITEMS,
                                options=ocp.CheckpointManagerOptions(read_only=True)) as mgr:
         args = {name: ocp.args.JsonRestore() if name == "meta" else ocp.args.StandardRestore()
                 for name in items}
         out = mgr.restore(step, args=ocp.args.Composite(**args))
     return {name: out[name] for name in items}, step
+
+
+def read_weights(path, *, ema: bool = True) -> tuple[dict, dict, int, bool]:
+    """``(weights, meta, step, used_ema)`` of the latest (or the given) step: the moving average
+    when ``ema`` and the run kept one, else the trained parameters."""
+    root, step = _resolve(path)
+    use_ema = ema and has_item(root / str(step), "ema")
+    name = "ema" if use_ema else "params"
+    out, _ = read_checkpoint(root / str(step), items=(name, "meta"))
+    return out[name], out["meta"], step, use_ema
 
 
 @dataclasses.dataclass(frozen=True)
@@ -171,6 +198,7 @@ class PolicyCheckpoint:
     execute_steps: int = 0
     privileged_state: bool = False  # its config's data.privileged_state (object poses in the state)
     action_source: str = ""  # 'keyframe' | 'recorded' | 'mixed' | '' (unknown)
+    ema: bool = False  # the weights are the run's moving average
 
 
 def resolve_action_source(train_config: dict, dataset_names) -> str:
@@ -192,22 +220,25 @@ def resolve_action_source(train_config: dict, dataset_names) -> str:
     return sources.pop() if len(sources) == 1 else "mixed"
 
 
-def load_policy_checkpoint(path) -> PolicyCheckpoint:
-    """``path``: a training workdir (its latest checkpoint) or one ``checkpoints/<step>`` folder."""
-    out, _ = read_checkpoint(path)
-    meta = out["meta"]
+def load_policy_checkpoint(path, *, ema: bool = True) -> PolicyCheckpoint:
+    """``path``: a training workdir (its latest checkpoint) or one ``checkpoints/<step>`` folder.
+
+    With ``ema`` (the default) the policy's weights are the moving average when the run kept one.
+    """
+    weights, meta, _, use_ema = read_weights(path, ema=ema)
     train_config = meta.get("train_config") or {}
     inputs = train_config.get("inputs")
     statistics = _stats_from_json(meta.get("dataset_statistics"))
     return PolicyCheckpoint(
         config=MLAConfig.from_dict(meta["model_config"]),
-        params={"params": out["params"]["policy"]},
+        params={"params": weights["policy"]},
         statistics=statistics,
         tokenizer=deserialize_tokenizer(meta.get("tokenizer")),
         inputs=None if inputs is None else tuple(inputs),
         execute_steps=int((train_config.get("eval") or {}).get("execute_steps", 0)),
         privileged_state=bool((train_config.get("data") or {}).get("privileged_state", False)),
         action_source=resolve_action_source(train_config, sorted(statistics or {})),
+        ema=use_ema,
     )
 
 

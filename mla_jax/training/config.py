@@ -57,6 +57,8 @@ def default_config(stage: str) -> ml_collections.ConfigDict:
     # with n = 4 DDIM steps on the rig, see README) or 'v_prediction'; clip_sample clips the x0 estimate to [-1, 1].
     c.model.prediction_type = "epsilon"
     c.model.clip_sample = False
+    # DDIM timesteps at sampling: 'leading' ({75, 50, 25, 0}, the paper's), 'trailing' ({99, 74, 49, 24}) or 'iddpm'
+    c.model.timestep_spacing = "leading"
 
     c.inputs = STAGE_INPUTS[stage]
 
@@ -94,6 +96,9 @@ def default_config(stage: str) -> ml_collections.ConfigDict:
     c.optimizer.b1 = 0.9
     c.optimizer.b2 = 0.999
     c.optimizer.grad_clip = 1.0
+    # > 0: keep an exponential moving average of the weights (warmed up, see training.state.ema_decay_at),
+    # saved beside them; evaluation and serving then run the average.
+    c.optimizer.ema_decay = 0.0
     c.optimizer.freeze = ""  # regex over '/'-joined parameter paths, e.g. 'policy/.*image_tokenizer'
 
     c.data = ml_collections.ConfigDict()
@@ -145,6 +150,7 @@ def model_config(config: ml_collections.ConfigDict) -> MLAConfig:
         extra["modalities"] = tuple(m.modalities)
     extra["prediction_type"] = str(m.get("prediction_type", "epsilon"))
     extra["clip_sample"] = bool(m.get("clip_sample", False))
+    extra["timestep_spacing"] = str(m.get("timestep_spacing", "leading"))
     return mla_config(m.preset, llama_overrides=llama, num_arms=int(m.num_arms),
                       action_horizon=int(m.action_horizon), **extra)
 
@@ -162,6 +168,8 @@ def validate(config: ml_collections.ConfigDict) -> None:
         raise ValueError(f"config.loss.shared_prefix must be True or False, got {config.loss.shared_prefix!r}")
     if config.optimizer.schedule not in ("constant", "cosine", "warmup_cosine"):
         raise ValueError(f"config.optimizer.schedule={config.optimizer.schedule!r}")
+    if not 0.0 <= float(config.optimizer.get("ema_decay", 0.0)) < 1.0:
+        raise ValueError(f"config.optimizer.ema_decay={config.optimizer.ema_decay!r} must be in [0, 1) (0: no average)")
     if config.steps < 1 or config.batch_size < 1:
         raise ValueError(f"config.steps ({config.steps}) and config.batch_size ({config.batch_size}) must be >= 1")
     if config.data.action_source not in ("", "recorded", "keyframe"):

@@ -35,6 +35,11 @@ def with_sharding(abstract, shardings):
     return jax.tree.map(lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s), abstract, shardings)
 
 
+def uses_ema(config: ml_collections.ConfigDict) -> bool:
+    """Whether the run keeps a moving average of its weights (``config.optimizer.ema_decay > 0``)."""
+    return float(config.optimizer.get("ema_decay", 0.0)) > 0.0
+
+
 def setup(config: ml_collections.ConfigDict, policy: Optional[nn.Module] = None, *,
           abstract_only: bool = False):
     """Modules, optimizer, mesh, shardings and fresh (sharded) parameters. No checkpoint I/O.
@@ -55,7 +60,8 @@ def setup(config: ml_collections.ConfigDict, policy: Optional[nn.Module] = None,
     p_shard = shard_lib.param_shardings(boxed, mesh)
     abstract_params = nn.meta.unbox(boxed)
     tx = make_optimizer(config.optimizer, int(config.steps), abstract_params)
-    abstract_state = jax.eval_shape(lambda p: create_state(p, tx, int(config.seed)), abstract_params)
+    ema = uses_ema(config)
+    abstract_state = jax.eval_shape(lambda p: create_state(p, tx, int(config.seed), ema), abstract_params)
     s_shard = shard_lib.state_shardings(abstract_state, p_shard, tx, mesh)
 
     @functools.partial(jax.jit, out_shardings=p_shard)
@@ -92,7 +98,7 @@ def train(config: ml_collections.ConfigDict, *, policy: Optional[nn.Module] = No
     latest = checkpointer.latest_step() if config.resume else None
     if latest is None and config.init_from:
         params, init_report = _init_from(config.init_from, params, built["param_shardings"])
-    state = jax.jit(lambda p: create_state(p, tx, int(config.seed)),
+    state = jax.jit(lambda p: create_state(p, tx, int(config.seed), uses_ema(config)),
                     out_shardings=built["state_shardings"])(params)
     if latest is not None:
         target = with_sharding(built["abstract_state"], built["state_shardings"])

@@ -73,8 +73,9 @@ def state_shardings(abstract_state, param_sharding_tree: Any, tx, mesh: Mesh):
     # Masked-out (frozen) branches hold no arrays; anything left that is not a sharding replicates.
     opt = jax.tree.map(lambda s: s if isinstance(s, NamedSharding) else replicated, opt,
                        is_leaf=lambda x: isinstance(x, NamedSharding))
+    ema = None if abstract_state.ema_params is None else param_sharding_tree
     return abstract_state.replace(step=replicated, params=param_sharding_tree, opt_state=opt,
-                                  rng=replicated)
+                                  rng=replicated, ema_params=ema)
 
 
 def global_batch(batch: Any, mesh: Mesh) -> Any:

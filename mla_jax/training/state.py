@@ -22,6 +22,7 @@ class TrainState:
     params: Any
     opt_state: Any
     rng: jax.Array  # the step's key is fold_in(rng, step), so a resumed run draws the same noise
+    ema_params: Any = None  # exponential moving average of params (None: config.optimizer.ema_decay = 0)
 
 
 def init_boxed_params(modules, rng: jax.Array, example) -> dict:
@@ -82,6 +83,23 @@ def log_merge_report(report: dict, source: str) -> None:
         log.info("init_from %s: not used by this stage: %s", source, name)
 
 
-def create_state(params: Any, tx: optax.GradientTransformation, seed: int) -> TrainState:
+def create_state(params: Any, tx: optax.GradientTransformation, seed: int, ema: bool = False) -> TrainState:
+    """A step-0 state; with ``ema`` the moving average starts at the initial parameters."""
     return TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=tx.init(params),
-                      rng=jax.random.key_data(jax.random.key(seed)))
+                      rng=jax.random.key_data(jax.random.key(seed)),
+                      ema_params=jax.tree.map(jnp.copy, params) if ema else None)
+
+
+def ema_decay_at(step: jax.Array, max_decay: float, power: float = 0.75) -> jax.Array:
+    """The averaging weight kept at ``step`` (0-based): ``min(max_decay, 1 - (1 + step)^-power)``.
+
+    The warm-up (Diffusion Policy's ``EMAModel``, power 3/4) keeps the average from being
+    dominated by the random initialization early on: 0 at step 0, 0.9 near step 20, 0.99 near 460.
+    """
+    step = jnp.asarray(step, jnp.float32)
+    return jnp.clip(1.0 - (1.0 + step) ** -power, 0.0, max_decay)
+
+
+def update_ema(ema_params: Any, params: Any, decay: jax.Array) -> Any:
+    """``decay * ema + (1 - decay) * params``, leaf by leaf."""
+    return jax.tree.map(lambda e, p: decay * e + (1.0 - decay) * p.astype(e.dtype), ema_params, params)

@@ -7,7 +7,7 @@ import jax
 import optax
 
 from mla_jax.training.objective import TrainModules, compute_losses
-from mla_jax.training.state import TrainState
+from mla_jax.training.state import TrainState, ema_decay_at, update_ema
 
 
 def train_step(modules: TrainModules, tx: optax.GradientTransformation, state: TrainState, batch):
@@ -18,7 +18,10 @@ def train_step(modules: TrainModules, tx: optax.GradientTransformation, state: T
     updates, opt_state = tx.update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
     metrics = dict(metrics, grad_norm=optax.global_norm(grads))
-    return state.replace(step=state.step + 1, params=params, opt_state=opt_state), metrics
+    ema = state.ema_params
+    if ema is not None:
+        ema = update_ema(ema, params, ema_decay_at(state.step, float(modules.config.optimizer.get("ema_decay", 0.0))))
+    return state.replace(step=state.step + 1, params=params, opt_state=opt_state, ema_params=ema), metrics
 
 
 def jit_train_step(modules: TrainModules, tx, state_shardings=None, batch_shardings=None):
