@@ -7,6 +7,8 @@ Only training uses them (post-training stage); inference never calls them.
 from __future__ import annotations
 
 import flax.linen as nn
+
+from mla_jax.layers import FlatDense
 import jax
 import jax.numpy as jnp
 
@@ -27,8 +29,8 @@ class DecoderLayer(nn.Module):
         mask = memory_mask[:, None, None, :]  # [B, 1, Q, Tm] broadcast over heads and queries
         x = x + attn("cross_attn")(h, memory, mask=mask)
         h = nn.LayerNorm(dtype=self.dtype, name="norm_mlp")(x)
-        h = nn.Dense(self.width * self.mlp_ratio, dtype=self.dtype, name="mlp_in")(h)
-        h = nn.Dense(self.width, dtype=self.dtype, name="mlp_out")(nn.gelu(h))
+        h = FlatDense(self.width * self.mlp_ratio, dtype=self.dtype, name="mlp_in")(h)
+        h = FlatDense(self.width, dtype=self.dtype, name="mlp_out")(nn.gelu(h))
         return x + h, None
 
 
@@ -45,7 +47,7 @@ class QueryDecoder(nn.Module):
     @nn.compact
     def __call__(self, hidden: jax.Array, hidden_mask: jax.Array) -> jax.Array:
         b = hidden.shape[0]
-        memory = nn.Dense(self.width, dtype=self.dtype, name="memory_proj")(hidden)
+        memory = FlatDense(self.width, dtype=self.dtype, name="memory_proj")(hidden)
         queries = self.param(
             "queries", nn.initializers.normal(0.02), (self.num_queries, self.width), jnp.float32)
         x = jnp.broadcast_to(queries.astype(self.dtype), (b, self.num_queries, self.width))
@@ -56,7 +58,7 @@ class QueryDecoder(nn.Module):
         x, _ = layers(self.width, self.num_heads, dtype=self.dtype, name="layers")(
             x, memory, hidden_mask)
         x = nn.LayerNorm(dtype=self.dtype, name="norm_out")(x)
-        return nn.Dense(self.out_dim, dtype=self.dtype, name="out")(x).astype(jnp.float32)
+        return FlatDense(self.out_dim, dtype=self.dtype, name="out")(x).astype(jnp.float32)
 
 
 class FutureDecoders(nn.Module):

@@ -4,6 +4,8 @@ from __future__ import annotations
 from typing import Sequence
 
 import flax.linen as nn
+
+from mla_jax.layers import FlatDense
 import jax
 import jax.numpy as jnp
 
@@ -27,9 +29,9 @@ class ProjectionHead(nn.Module):
 
     @nn.compact
     def __call__(self, tokens: jax.Array) -> jax.Array:
-        x = nn.Dense(self.hidden_dim, dtype=self.dtype, name="fc1")(tokens)
+        x = FlatDense(self.hidden_dim, dtype=self.dtype, name="fc1")(tokens)
         x = nn.relu(x)
-        x = nn.Dense(self.out_dim, dtype=self.dtype, name="fc2")(x).astype(jnp.float32)
+        x = FlatDense(self.out_dim, dtype=self.dtype, name="fc2")(x).astype(jnp.float32)
         return l2_normalize(x)
 
 

@@ -42,6 +42,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mla_jax.layers import FlatDense
 from mla_jax.model.presets import LlamaConfig
 
 # Logical axis names of activations and of the KV cache (mapped onto the mesh by sharding.py).
@@ -129,9 +130,9 @@ class RMSNorm(nn.Module):
         return weight.astype(x.dtype) * y.astype(x.dtype)
 
 
-def _dense(features: int, axes, name: str, cfg: LlamaConfig) -> nn.Dense:
-    return nn.Dense(features, use_bias=False, dtype=jnp.dtype(cfg.dtype), param_dtype=jnp.dtype(cfg.param_dtype),
-                    kernel_init=nn.with_logical_partitioning(_DENSE_INIT, axes), name=name)
+def _dense(features: int, axes, name: str, cfg: LlamaConfig) -> FlatDense:
+    return FlatDense(features, use_bias=False, dtype=jnp.dtype(cfg.dtype), param_dtype=jnp.dtype(cfg.param_dtype),
+                     kernel_init=nn.with_logical_partitioning(_DENSE_INIT, axes), name=name)
 
 
 class Attention(nn.Module):

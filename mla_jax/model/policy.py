@@ -41,6 +41,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mla_jax.layers import FlatDense
 from mla_jax.model import diffusion
 from mla_jax.model.config import MLAConfig
 from mla_jax.model.llama import KVCache, Llama, RMSNorm, init_cache
@@ -209,9 +210,9 @@ class ActionEmbedder(nn.Module):
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        x = nn.Dense(self.d_model, dtype=self.dtype, kernel_init=_EMBED_INIT, name="fc1")(x)
+        x = FlatDense(self.d_model, dtype=self.dtype, kernel_init=_EMBED_INIT, name="fc1")(x)
         x = nn.gelu(x, approximate=True)
-        return nn.Dense(self.d_model, dtype=self.dtype, kernel_init=_EMBED_INIT, name="fc2")(x)
+        return FlatDense(self.d_model, dtype=self.dtype, kernel_init=_EMBED_INIT, name="fc2")(x)
 
 
 def timestep_embedding(t: jax.Array, dim: int = 256, max_period: float = 10000.0) -> jax.Array:
@@ -232,9 +233,9 @@ class TimestepEmbedder(nn.Module):
     @nn.compact
     def __call__(self, t: jax.Array) -> jax.Array:
         x = timestep_embedding(t, self.frequency_dim)
-        x = nn.Dense(self.d_model, dtype=self.dtype, kernel_init=_EMBED_INIT, name="fc1")(x)
+        x = FlatDense(self.d_model, dtype=self.dtype, kernel_init=_EMBED_INIT, name="fc1")(x)
         x = nn.silu(x)
-        return nn.Dense(self.d_model, dtype=self.dtype, kernel_init=_EMBED_INIT, name="fc2")(x)[:, None, :]
+        return FlatDense(self.d_model, dtype=self.dtype, kernel_init=_EMBED_INIT, name="fc2")(x)[:, None, :]
 
 
 class FinalLayer(nn.Module):
@@ -250,9 +251,9 @@ class FinalLayer(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         x = RMSNorm(1e-6, name="norm")(x)
-        x = nn.Dense(self.d_model, dtype=self.dtype, kernel_init=_XAVIER, name="fc1")(x)
+        x = FlatDense(self.d_model, dtype=self.dtype, kernel_init=_XAVIER, name="fc1")(x)
         x = nn.gelu(x, approximate=True)
-        x = nn.Dense(self.out_dim, dtype=self.dtype, kernel_init=nn.initializers.zeros, name="fc2")(x)
+        x = FlatDense(self.out_dim, dtype=self.dtype, kernel_init=nn.initializers.zeros, name="fc2")(x)
         return x.astype(jnp.float32)
 
 

@@ -7,6 +7,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from mla_jax.layers import FlatDense
 from mla_jax.tokenizers._checks import check_input
 from mla_jax.types import TACTILE_DIM_PER_ARM
 
@@ -20,9 +21,9 @@ class _MLP(nn.Module):
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        x = nn.Dense(self.d_model, dtype=self.dtype, param_dtype=self.param_dtype, name="fc1")(x.astype(self.dtype))
+        x = FlatDense(self.d_model, dtype=self.dtype, param_dtype=self.param_dtype, name="fc1")(x.astype(self.dtype))
         x = nn.gelu(x)
-        return nn.Dense(self.d_model, dtype=self.dtype, param_dtype=self.param_dtype, name="fc2")(x)
+        return FlatDense(self.d_model, dtype=self.dtype, param_dtype=self.param_dtype, name="fc2")(x)
 
 
 class TactileTokenizer(nn.Module):

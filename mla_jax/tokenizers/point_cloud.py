@@ -25,6 +25,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+from mla_jax.layers import FlatDense
 from mla_jax.geometry import farthest_point_sample, gather_points, knn
 from mla_jax.tokenizers._checks import check_input
 
@@ -113,7 +114,7 @@ class PointCloudTokenizer(nn.Module):
         points = check_input("points", points, rank=3, last=3, layout="[B, N, 3]")
         self._check_config(points.shape[1])
         def dense(width, name, use_bias=True):
-            return nn.Dense(width, use_bias=use_bias, dtype=self.dtype, param_dtype=self.param_dtype, name=name)
+            return FlatDense(width, use_bias=use_bias, dtype=self.dtype, param_dtype=self.param_dtype, name=name)
 
         xyz = points.astype(jnp.float32)
         feats = dense(self.embed_dim, "embed")(xyz.astype(self.dtype))
