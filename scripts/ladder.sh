@@ -21,6 +21,7 @@ EVAL_BATCH=${EVAL_BATCH:-25}
 PREDICTION=${PREDICTION:-sample}
 # DDIM timesteps: 'trailing' ({99, 74, 49, 24}) lifted that to 62%; an epsilon denoiser needs 'leading'.
 SPACING=${SPACING:-$([ "$PREDICTION" = epsilon ] && echo leading || echo trailing)}
+EMA=${EMA:-0.999}  # the moving average of the weights that evaluation runs (0: none)
 DEMOS=${DEMOS:-runs/ladder/demos}
 OUT=${OUT:-runs/ladder/${RUNG}_${TASK}}
 
@@ -34,7 +35,7 @@ common=(--config.workdir="$OUT/train" --config.steps="$STEPS" --config.batch_siz
         --config.data.dataset_dirs="$data" --config.data.action_source=recorded --config.data.anchors=all
         --config.model.action_horizon="$HORIZON" --config.model.prediction_type="$PREDICTION"
         --config.model.clip_sample="$([ "$PREDICTION" = epsilon ] && echo False || echo True)"
-        --config.model.timestep_spacing="$SPACING")
+        --config.model.timestep_spacing="$SPACING" --config.optimizer.ema_decay="$EMA")
 # (importing MuJoCo may print a notice first: the answer is the last line)
 arms=$(python -c "from mla_jax.sim.tasks import get_task; print(get_task('$TASK').num_arms)" 2>/dev/null | tail -n 1)
 case "$RUNG" in

@@ -108,6 +108,15 @@ def test_statistics_are_cached_and_match_keyframe_deltas(rig_dir, tmp_path):
     np.testing.assert_allclose(stats.action.q01[0], np.quantile(xs, 0.01), rtol=1e-4)
     np.testing.assert_allclose(stats.action.q99[0], np.quantile(xs, 0.99), rtol=1e-4)
     assert dataset_statistics(cfg)["mla_rig_push"].cache_key == stats.cache_key
+    # the rig's scripted actions have no outliers: they normalize over [min, max] (nothing clipped) ...
+    np.testing.assert_allclose([stats.action.low[0], stats.action.high[0]], [min(xs), max(xs)], rtol=1e-4)
+    # ... unless the config asks for the paper's [q01, q99]
+    quant = dataset_statistics(_config(rig_dir, tmp_path, action_bounds="quantile"))["mla_rig_push"]
+    assert quant.cache_key != stats.cache_key
+    np.testing.assert_allclose([quant.action.low[0], quant.action.high[0]], [np.quantile(xs, 0.01), np.quantile(xs, 0.99)],
+                               rtol=1e-4)
+    with pytest.raises(ValueError, match="action_bounds"):
+        _config(rig_dir, tmp_path, action_bounds="percentile")
 
 
 def test_statistics_recomputed_when_dataset_regenerated_at_same_path(tmp_path):

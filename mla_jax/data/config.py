@@ -175,6 +175,8 @@ class DataConfig:
     stats_cache_dir: where normalization statistics are cached; None uses ~/.cache/mla_jax/data_stats.
     privileged_state: append the recorded object poses (the rig's ``observation/object_pose``) to the
       robot state, for privileged policies that bypass perception.
+    action_bounds: the action normalization rule, 'quantile' ([q01, q99]) or 'minmax' ([min, max]);
+      '' uses each dataset's registry default (``DatasetSpec.default_action_bounds``).
     cache_samples: keep every episode's processed samples in memory after the first pass (decoding,
       point-cloud FPS and image resizing then run once, not once per epoch); for datasets that fit
       in memory, such as the rig's demonstrations.
@@ -192,6 +194,7 @@ class DataConfig:
     stats_cache_dir: Optional[str] = None
     privileged_state: bool = False
     cache_samples: bool = False
+    action_bounds: str = ""
 
     def __post_init__(self):
         if not self.datasets:
@@ -201,5 +204,7 @@ class DataConfig:
             raise ValueError(f"DataConfig.datasets names must be unique, got {names}")
         if sum(d.weight for d in self.datasets) <= 0:
             raise ValueError(f"DataConfig.datasets weights sum to zero: {names}")
+        if self.action_bounds not in ("", "quantile", "minmax"):
+            raise ValueError(f"DataConfig.action_bounds must be '', 'quantile' or 'minmax', got {self.action_bounds!r}")
         if self.rotation not in ("delta", "absolute"):
             raise ValueError(f"DataConfig.rotation must be 'delta' or 'absolute', got {self.rotation!r}")

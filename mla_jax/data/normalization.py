@@ -6,7 +6,9 @@ on [-1, 1] (inputs are clipped first, as the policy's samples can overshoot).
 
 The range ``[low, high]`` (``Bounds.low``/``Bounds.high``) depends on the quantity:
 
-* actions: ``[q01, q99]`` (``rule="quantile"``): the rare large deltas saturate at +-1;
+* actions: ``[q01, q99]`` (``rule="quantile"``, the paper's): the rare large deltas saturate at
+  +-1; or the data's ``[min, max]`` (``rule="minmax"``, margin 0) where there are no outliers to
+  clip (the rig's scripted demonstrations, ``DatasetSpec.default_action_bounds``);
 * states: the data's ``[min, max]`` widened by ``STATE_MARGIN`` of its width on each side
   (``rule="minmax"``): a state's extremes are real poses, not outliers (the rig's home pose,
   where every episode starts, is the highest and farthest tcp position of the data), so no

@@ -53,7 +53,12 @@ def _stats_transform(config: DataConfig, ds_cfg: DatasetConfig) -> dict:
     return {"name": ds_cfg.name, "kind": spec.kind, "action_source": source, "anchors": anchors,
             "rotation": config.rotation, "keyframes": resolve_keyframes(config, ds_cfg).cache_dict(),
             "state_bounds": f"minmax+{STATE_MARGIN:g} over every frame", "min_range": MIN_RANGE,
-            "privileged_state": bool(config.privileged_state)}
+            "privileged_state": bool(config.privileged_state), "action_bounds": action_bounds_rule(config, spec)}
+
+
+def action_bounds_rule(config: DataConfig, spec) -> str:
+    """The action normalization rule for one dataset: the config's, or the registry default."""
+    return config.action_bounds or spec.default_action_bounds
 
 
 def _standardize(raw, name, spec, privileged: bool):
@@ -66,7 +71,8 @@ def dataset_statistics(
 ) -> Dict[str, DatasetStatistics]:
     """Normalization bounds of the actions and states the model sees, per dataset.
 
-    Actions: q01/q99 of the (transformed) action chunks' first actions. States: min/max over
+    Actions: q01/q99 (or min/max, ``DataConfig.action_bounds``) of the (transformed) action chunks'
+    first actions. States: min/max over
     every frame widened by ``normalization.STATE_MARGIN`` (see ``mla_jax.data.normalization``).
 
     Computed over the whole ``split`` (all processes agree) and cached as JSON under
@@ -111,7 +117,7 @@ def _compute_statistics(config, ds_cfg, builder, split, key) -> DatasetStatistic
         raise DataError(f"no actions in split {split!r} to compute statistics from", dataset=ds_cfg.name)
     actions = np.concatenate(acts)
     return DatasetStatistics(
-        action=Bounds.from_samples(actions),
+        action=Bounds.from_samples(actions, rule=action_bounds_rule(config, spec), margin=0.0),
         state=Bounds.from_samples(np.concatenate(states), rule="minmax", margin=STATE_MARGIN) if states else None,
         num_transitions=int(actions.shape[0]), num_episodes=episodes, cache_key=key,
     )

@@ -33,6 +33,10 @@ class DatasetSpec:
     default_keyframe_mode: the keyframe rule used when ``KeyframeConfig.mode`` is None: 'rig' for
       our rig (its joint velocities never look stopped; see ``mla_jax.data.keyframes``),
       'peract' for the rest.
+    default_action_bounds: the action normalization rule when ``DataConfig.action_bounds`` is '':
+      'quantile' ([q01, q99], the paper's: real teleoperation has outliers) or 'minmax' (the rig's
+      scripted experts have none; their largest commands, full-speed moves and the turn to an
+      object's heading, are the 1% tails that q01/q99 would clip).
     """
 
     name: str
@@ -50,6 +54,7 @@ class DatasetSpec:
     num_arms: int = 1
     default_action_source: str = "recorded"
     default_keyframe_mode: str = "peract"
+    default_action_bounds: str = "quantile"
     verified: bool = False
     notes: str = ""
 
@@ -63,6 +68,7 @@ RIG_SPEC = DatasetSpec(
     state_keys=("state",),
     default_action_source="keyframe",
     default_keyframe_mode="rig",
+    default_action_bounds="minmax",
     verified=True,
     notes="Our MJX rig; schema in mla_jax.sim.rlds_writer. num_arms read from episode_metadata.",
 )

@@ -115,6 +115,7 @@ def default_config(stage: str) -> ml_collections.ConfigDict:
     # keep processed samples in memory after the first epoch: 'auto' (datasets under 2 GB on disk),
     # 'on' or 'off'
     c.data.cache_samples = "auto"
+    c.data.action_bounds = ""  # '' (each dataset's default: min/max for the rig) | 'quantile' | 'minmax'
     c.data.privileged_state = False  # append the rig's object poses to the state (no perception needed)
     # '': the preset's ('bare' for the rig preset, else 'openvla'); 'openvla': "In: What action should
     # the robot take to ...?\nOut:"; 'bare': the instruction alone

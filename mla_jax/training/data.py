@@ -157,6 +157,7 @@ def data_config(config, model: MLAConfig, dirs):
     return DataConfig(datasets=tuple(datasets), max_text_len=model.max_text_len,
                       shuffle_buffer=int(config.data.shuffle_buffer),
                       privileged_state=bool(config.data.privileged_state),
+                      action_bounds=str(config.data.get("action_bounds", "")),
                       cache_samples=_cache_samples(config, dirs))
 
 
