@@ -47,12 +47,12 @@ case "$RUNG" in
     if [ "$objects" = "0" ]; then
       echo "$data records no object poses: regenerate it with mla_jax.sim.make_demos" >&2; exit 2
     fi
-    rung=(--config.model.preset=tiny --config.model.num_arms="$arms"
+    rung=(--config.model.preset="${PRESET:-tiny}" --config.model.num_arms="$arms"
           --config.model.state_dim=$((7 * arms + 7 * objects))
           --config.model.modalities="('state',)" --config.inputs="('state',)"
           --config.data.privileged_state=True --config.loss.contrastive_weight=0) ;;
   full)
-    rung=(--config.model.preset=rig --config.model.num_arms="$arms") ;;
+    rung=(--config.model.preset="${PRESET:-rig}" --config.model.num_arms="$arms") ;;
   *) echo "unknown RUNG=$RUNG (privileged | full)" >&2; exit 2 ;;
 esac
 

@@ -30,3 +30,6 @@ def test_two_symmetric_chunks_follow_the_tanh_posterior():
     want = np.mean((eps_hat - eps) ** 2)
     np.testing.assert_allclose(got, want, rtol=1e-4)
     assert 0.0 < got < 1.0  # better than predicting zero (MSE 1), worse than knowing the chunk
+    # on the clean chunk (a sample-predicting policy's loss): the posterior mean against x_0 = +1
+    got_x0 = blind_denoiser_mse(ref, held, SCHEDULE, seed=3, prediction_type="sample")
+    np.testing.assert_allclose(got_x0, np.mean((np.tanh(s * xt / n**2) - 1.0) ** 2), rtol=1e-4)

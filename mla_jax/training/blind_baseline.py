@@ -7,7 +7,9 @@ the posterior mean over a reference set of action chunks ``{a_i}`` is a softmax 
 ``-||x_t - sqrt(abar_t) a_i||^2 / (2 (1 - abar_t))`` (the data distribution taken as the
 empirical one). Its MSE on held-out chunks (other episodes than the reference set) is the
 baseline: a trained policy whose diffusion loss is not well below it has not learned to use
-its inputs.
+its inputs. For a policy that predicts the clean chunk (``prediction_type='sample'``) the same
+posterior mean is the blind denoiser's output, and its MSE against ``a_0`` is the baseline
+(``--prediction sample``).
 
     python -m mla_jax.training.blind_baseline --data DIR [--horizon 8 --num-eval 2048]
 """
@@ -25,9 +27,12 @@ from mla_jax.model.diffusion import DiffusionSchedule, make_schedule
 
 
 def blind_denoiser_mse(reference: np.ndarray, held_out: np.ndarray, schedule: DiffusionSchedule, *,
-                       seed: int = 0, chunk: int = 256) -> float:
-    """Epsilon-MSE of the posterior-mean denoiser built on ``reference`` f32[N, H*D], evaluated on
-    ``held_out`` f32[M, H*D] chunks with ``t ~ U{0..T-1}`` and ``eps ~ N(0, I)`` as in training."""
+                       seed: int = 0, chunk: int = 256, prediction_type: str = "epsilon") -> float:
+    """MSE of the posterior-mean denoiser built on ``reference`` f32[N, H*D], evaluated on
+    ``held_out`` f32[M, H*D] chunks with ``t ~ U{0..T-1}`` and ``eps ~ N(0, I)`` as in training:
+    on the noise (``prediction_type='epsilon'``) or on the clean chunk (``'sample'``)."""
+    if prediction_type not in ("epsilon", "sample"):
+        raise ValueError(f"prediction_type must be 'epsilon' or 'sample', got {prediction_type!r}")
     ref = jnp.asarray(reference, jnp.float32)
     x0 = jnp.asarray(held_out, jnp.float32)
     if ref.ndim != 2 or x0.ndim != 2 or ref.shape[1] != x0.shape[1]:
@@ -44,6 +49,8 @@ def blind_denoiser_mse(reference: np.ndarray, held_out: np.ndarray, schedule: Di
         # -||xt - s a_i||^2 / (2 n^2), dropping the term constant in i
         logits = (s * (xt @ ref.T) - 0.5 * s * s * ref_sq[None]) / (n * n)
         mean = jax.nn.softmax(logits, axis=1) @ ref
+        if prediction_type == "sample":
+            return jnp.mean(jnp.square(mean - x0), axis=1)
         eps_hat = (xt - s * mean) / n
         return jnp.mean(jnp.square(eps_hat - eps), axis=1)
 
@@ -90,17 +97,20 @@ def main(argv=None) -> int:
     p.add_argument("--held-out-fraction", type=float, default=0.2, help="episodes kept out of the reference set")
     p.add_argument("--timesteps", type=int, default=100)
     p.add_argument("--beta-schedule", default="squaredcos_cap_v2")
+    p.add_argument("--prediction", default="epsilon", choices=("epsilon", "sample"),
+                   help="the denoiser's target the baseline is measured on (the policy's prediction_type)")
+    p.add_argument("--privileged", action="store_true", help="statistics as a privileged_state run computes them")
     args = p.parse_args(argv)
-    chunks, episode = dataset_action_chunks(args.data, args.horizon, args.num_arms)
+    chunks, episode = dataset_action_chunks(args.data, args.horizon, args.num_arms, privileged=args.privileged)
     num_episodes = int(episode.max()) + 1
     cut = max(1, int(round(num_episodes * (1 - args.held_out_fraction))))
     ref, held = chunks[episode < cut], chunks[episode >= cut]
     rng = np.random.default_rng(0)
     held = held[rng.permutation(len(held))[: args.num_eval]]
     schedule = make_schedule(args.timesteps, args.beta_schedule)
-    mse = blind_denoiser_mse(ref, held, schedule)
+    mse = blind_denoiser_mse(ref, held, schedule, prediction_type=args.prediction)
     print(json.dumps({"data": args.data, "horizon": args.horizon, "reference_chunks": int(len(ref)),
-                      "held_out_chunks": int(len(held)), "blind_denoiser_eps_mse": mse}))
+                      "held_out_chunks": int(len(held)), "prediction": args.prediction, "blind_denoiser_mse": mse}))
     return 0
 
 
