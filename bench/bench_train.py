@@ -2,6 +2,7 @@
 
     python bench/bench_train.py [--preset small] [--stage sft] [--batch 8] [--rounds 5]
     python bench/bench_train.py --compare-prefix [--preset small] [--stage sft] [--batch 8] [--repeats 4]
+    python bench/bench_train.py --compare-dense [--preset rig] [--batch 32]
 
 Everything is measured in one run on the same machine: the roofline is the FLOP/s of a square
 float32 matmul (``--matmul-size``) timed between the train-step rounds, so the ratio holds up
@@ -16,6 +17,10 @@ noisy suffixes on its KV cache) and with the tiled form (the observation tiled r
 the full sequence), alternating the two within each round (and which goes first), and prints
 both medians, their ratio, the median of the per-round ratios, and XLA's FLOP count of each
 compiled step.
+
+``--compare-dense`` times the same step with every ``layers.FlatDense`` (the default: matmuls on
+inputs flattened to 2-D) and with plain ``flax.linen.Dense`` on the N-D inputs (same parameters),
+alternating within each round.
 """
 import argparse
 import functools
@@ -51,6 +56,46 @@ def flops_of(jitted, *args):
     return float(cost.get("flops", float("nan")))
 
 
+def _alternate(args, steps, state, batch):
+    """Per-round step times of each compiled step, alternating which goes first."""
+    rows = {name: [] for name in steps}
+    names = list(steps)
+    for i in range(args.rounds):
+        for name in (names if i % 2 == 0 else names[::-1]):
+            fn = steps[name]
+            rows[name].append(timed(lambda s: fn(s, batch)[1]["loss"], state, iters=args.iters))
+    return rows
+
+
+def compare_dense(args, c):
+    """Step time with FlatDense (2-D matmuls) against plain N-D nn.Dense, same parameters."""
+    import flax.linen as nn
+
+    from mla_jax.layers import FlatDense
+
+    built = setup(c)
+    model, modules, tx = built["model"], built["modules"], built["tx"]
+    batch = jax.tree.map(jnp.asarray, synthetic_batch(model, args.batch, 0, 0, future=args.stage == "post"))
+    state = jax.jit(lambda p_: create_state(p_, tx, 0))(built["params"])
+    flat_call = FlatDense.__call__
+    steps = {}
+    try:
+        for name, call in (("flat", flat_call), ("nd", nn.Dense.__call__)):
+            FlatDense.__call__ = call  # read when the step is traced, below; restored after
+            steps[name] = jax.jit(functools.partial(train_step, modules, tx)).lower(state, batch).compile()
+    finally:
+        FlatDense.__call__ = flat_call
+    rows = _alternate(args, steps, state, batch)
+    med = {k: statistics.median(v) for k, v in rows.items()}
+    per_round = [n / f for f, n in zip(rows["flat"], rows["nd"])]
+    print(f"preset={args.preset} stage={args.stage} batch {args.batch} x {args.repeats} repeats; medians of "
+          f"{args.rounds} rounds x {args.iters} steps")
+    for name in steps:
+        print(f"{name:5s} train step {med[name] * 1e3:9.1f} ms  (rounds: {', '.join(f'{x * 1e3:.0f}' for x in rows[name])})")
+    print(f"N-D Dense / FlatDense: {med['nd'] / med['flat']:.2f}x (median of the per-round ratios "
+          f"{statistics.median(per_round):.2f}x)")
+
+
 def compare_prefix(args, c):
     """Step time of the shared-prefix and the tiled objective on one batch, and their ratio."""
     built = setup(c)
@@ -70,12 +115,8 @@ def compare_prefix(args, c):
         cost = cost[0] if isinstance(cost, (list, tuple)) else cost
         flops[name] = float(cost.get("flops", float("nan")))
         steps[name] = compiled
-    rows = {name: [] for name in steps}
-    for i in range(args.rounds):
-        # alternate which form goes first, so that a load change on a shared machine hits both alike
-        for name in (("shared", "tiled") if i % 2 == 0 else ("tiled", "shared")):
-            fn = steps[name]
-            rows[name].append(timed(lambda s: fn(s, batch)[1]["loss"], state, iters=args.iters))
+    # alternate which form goes first, so that a load change on a shared machine hits both alike
+    rows = _alternate(args, steps, state, batch)
     med = {k: statistics.median(v) for k, v in rows.items()}
     print(f"preset={args.preset} stage={args.stage} batch {args.batch} x {args.repeats} repeats x "
           f"{model.seq_len} tokens (prefix {model.prefix_len}); {jax.device_count()} device(s) "
@@ -101,6 +142,8 @@ def main():
     p.add_argument("--matmul-size", type=int, default=1024)
     p.add_argument("--compare-prefix", action="store_true",
                    help="time the shared-prefix step against the tiled one (config.loss.shared_prefix)")
+    p.add_argument("--compare-dense", action="store_true",
+                   help="time the step with FlatDense (2-D matmuls) against plain N-D nn.Dense")
     args = p.parse_args()
 
     c = default_config(args.stage)
@@ -110,6 +153,8 @@ def main():
     c.mesh.data = 1
     if args.compare_prefix:
         return compare_prefix(args, c)
+    if args.compare_dense:
+        return compare_dense(args, c)
     built = setup(c)
     model, modules, tx = built["model"], built["modules"], built["tx"]
     batch = jax.tree.map(jnp.asarray, synthetic_batch(model, args.batch, 0, 0, future=args.stage == "post"))
