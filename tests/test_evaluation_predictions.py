@@ -132,7 +132,8 @@ def test_non_post_checkpoint_is_refused_by_name_and_stage(tmp_path):
     c = tiny_config("sft", tmp_path / "sft")
     ckpt = Checkpointer(c.workdir, async_save=False)
     state = SimpleNamespace(params={"policy": {"w": np.zeros(2, np.float32)}, "heads": {"w": np.zeros(2, np.float32)}},
-                            step=np.int32(1), opt_state={"mu": np.zeros(2, np.float32)}, rng=np.zeros(2, np.uint32))
+                            step=np.int32(1), opt_state={"mu": np.zeros(2, np.float32)}, rng=np.zeros(2, np.uint32),
+                            ema_params=None)
     ckpt.save(1, state, make_meta(c, model_config(c), None, None, 1))
     ckpt.close()
     with pytest.raises(P.NotPostTrainedError,
