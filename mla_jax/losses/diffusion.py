@@ -2,8 +2,8 @@
 
 The backbone reads the noisy action chunk ``x_t = sqrt(abar_t) a_0 + sqrt(1 - abar_t) eps`` and
 predicts ``eps`` (the paper's choice), the clean chunk ``a_0`` or ``v``, as the policy's
-``prediction_type`` says (:func:`diffusion_target`). Each sample is seen ``r`` times per step with independent ``(t, eps)`` (the
-official code's ``repeated_diffusion_steps = 4``). The noise comes as ``r * B`` copy-major rows;
+``prediction_type`` says (:func:`diffusion_target`). Each sample is seen ``r`` times per step
+with independent ``(t, eps)`` (the official code's ``repeated_diffusion_steps = 4``). The noise comes as ``r * B`` copy-major rows;
 the objective either runs the r noisy suffixes on one shared prefix pass (the default, see
 ``mla_jax.training.objective``) or tiles the whole batch r times (:func:`tile_batch`).
 """

@@ -7,10 +7,10 @@ Only training uses them (post-training stage); inference never calls them.
 from __future__ import annotations
 
 import flax.linen as nn
-
-from mla_jax.layers import FlatDense
 import jax
 import jax.numpy as jnp
+
+from mla_jax.layers import FlatDense
 
 
 class DecoderLayer(nn.Module):

@@ -4,10 +4,10 @@ from __future__ import annotations
 from typing import Sequence
 
 import flax.linen as nn
-
-from mla_jax.layers import FlatDense
 import jax
 import jax.numpy as jnp
+
+from mla_jax.layers import FlatDense
 
 CONTRASTIVE_MODALITIES = ("image", "point_cloud", "tactile")
 

@@ -25,8 +25,8 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from mla_jax.layers import FlatDense
 from mla_jax.geometry import farthest_point_sample, gather_points, knn
+from mla_jax.layers import FlatDense
 from mla_jax.tokenizers._checks import check_input
 
 _LOCAL_NORMS = ("radius", "axis_max", "none")
