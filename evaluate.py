@@ -40,6 +40,7 @@ from tqdm import tqdm
 from mla_jax.evaluation import report as report_lib
 from mla_jax.compile_cache import enable_compile_cache
 from mla_jax.evaluation import rollout, video
+from mla_jax.model import diffusion
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -54,7 +55,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--ddim-steps", type=int, default=None, help="default: the checkpoint's num_ddim_steps")
     p.add_argument("--no-ema", action="store_true",
                    help="run the trained weights even when the checkpoint holds their moving average")
-    p.add_argument("--timestep-spacing", choices=("leading", "trailing", "iddpm"), default=None,
+    p.add_argument("--timestep-spacing", choices=diffusion.TIMESTEP_SPACINGS, default=None,
                    help="DDIM timesteps (default: the checkpoint's timestep_spacing)")
     p.add_argument("--execute-steps", type=int, default=None,
                    help="actions of each predicted chunk executed per policy call (default: the checkpoint's)")

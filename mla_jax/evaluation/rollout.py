@@ -48,6 +48,7 @@ from mla_jax.model.policy import MLAPolicy, sample_actions
 from mla_jax.sim import control
 from mla_jax.sim.control import wrap_angle
 from mla_jax.sim.env import RigEnv, RigObservation, SimState
+from mla_jax.sim.experts.base import move_action
 from mla_jax.types import Observation
 
 from mla_jax.data.normalization import Bounds, normalize, unnormalize
@@ -423,12 +424,12 @@ def keyframe_controller(policy: Controller, env, *, pos_tol: float = 0.005, rot_
     if timeout < 1 or pos_tol <= 0 or rot_tol <= 0:
         raise ValueError(f"keyframe_controller: timeout >= 1, pos_tol > 0, rot_tol > 0 required, got "
                          f"{timeout}, {pos_tol}, {rot_tol}")
-    from mla_jax.sim import control
-
     arms = int(env.num_arms)
     measure = measure or rig_measure(env)
     max_pos = control.MAX_DELTA_POS if max_delta_pos is None else min(max_delta_pos, control.MAX_DELTA_POS)
     max_rot = control.MAX_DELTA_ROT if max_delta_rot is None else min(max_delta_rot, control.MAX_DELTA_ROT)
+    # per environment and arm: the limited step from the measured pose towards the target
+    servo = jax.vmap(jax.vmap(move_action, in_axes=(0, 0, 0, 0, 0, None, None)), in_axes=(0, 0, 0, 0, 0, None, None))
 
     def init(b: int) -> KeyframeCarry:
         return KeyframeCarry(
@@ -475,11 +476,8 @@ def keyframe_controller(policy: Controller, env, *, pos_tol: float = 0.005, rot_
         target = pick(new_target, c.target).reshape(b, arms, 7)
         arrived = jnp.where(need, False, c.arrived) | reached(target, pose)
         grip = jnp.where(arrived[:, None], target[..., 6], hold)
-        dp = target[..., :3] - pose[..., :3]
-        norm = jnp.linalg.norm(dp, axis=-1, keepdims=True)
-        dp = dp * jnp.minimum(1.0, max_pos / jnp.maximum(norm, 1e-9))
-        drpy = jnp.clip(wrap_angle(target[..., 3:6] - pose[..., 3:6]), -max_rot, max_rot)
-        action = jnp.concatenate([dp, drpy, jnp.clip(grip, 0.0, 1.0)[..., None]], axis=-1).reshape(b, arms * 7)
+        action = servo(pose[..., :3], pose[..., 3:6], target[..., :3], target[..., 3:6], jnp.clip(grip, 0.0, 1.0),
+                       max_pos, max_rot).reshape(b, arms * 7)
         carry = KeyframeCarry(
             policy=jax.tree_util.tree_map(pick, new_policy, c.policy), target=target.reshape(b, arms * 7),
             hold=hold, steps=jnp.where(need, 0, c.steps) + 1, arrived=arrived, opening=opening,

@@ -175,16 +175,19 @@ def validate_observation(observation: Observation, config: MLAConfig, *, check_v
                              f"{tokens[out_of_range][:4].tolist()} at real (masked-in) positions")
 
 
+def _check_kind(name: str, x, kind, label: str) -> None:
+    if not jnp.issubdtype(jnp.result_type(x), kind):
+        raise ValueError(f"{name}: expected {label} dtype, found {jnp.result_type(x)}")
+
+
 def _validate_suffix(config: MLAConfig, noisy_actions, timesteps, batch: int) -> None:
     want = (batch, config.action_horizon, config.action_dim)
     if tuple(np.shape(noisy_actions)) != want:
         raise ValueError(f"noisy_actions: expected shape {want}, found {tuple(np.shape(noisy_actions))}")
-    if not jnp.issubdtype(jnp.result_type(noisy_actions), jnp.floating):
-        raise ValueError(f"noisy_actions: expected a floating dtype, found {jnp.result_type(noisy_actions)}")
+    _check_kind("noisy_actions", noisy_actions, jnp.floating, "a floating")
     if tuple(np.shape(timesteps)) != (batch,):
         raise ValueError(f"timesteps: expected shape {(batch,)}, found {tuple(np.shape(timesteps))}")
-    if not jnp.issubdtype(jnp.result_type(timesteps), jnp.integer):
-        raise ValueError(f"timesteps: expected an integer dtype, found {jnp.result_type(timesteps)}")
+    _check_kind("timesteps", timesteps, jnp.integer, "an integer")
 
 
 def _validate_shared_suffix(config: MLAConfig, noisy_actions, timesteps, batch: int) -> None:
@@ -192,12 +195,10 @@ def _validate_shared_suffix(config: MLAConfig, noisy_actions, timesteps, batch: 
     want = (config.action_horizon, config.action_dim)
     if len(shape) != 4 or shape[0] != batch or shape[2:] != want or shape[1] < 1:
         raise ValueError(f"noisy_actions: expected shape (B={batch}, r, {want[0]}, {want[1]}), found {shape}")
-    if not jnp.issubdtype(jnp.result_type(noisy_actions), jnp.floating):
-        raise ValueError(f"noisy_actions: expected a floating dtype, found {jnp.result_type(noisy_actions)}")
+    _check_kind("noisy_actions", noisy_actions, jnp.floating, "a floating")
     if tuple(np.shape(timesteps)) != shape[:2]:
         raise ValueError(f"timesteps: expected shape {shape[:2]}, found {tuple(np.shape(timesteps))}")
-    if not jnp.issubdtype(jnp.result_type(timesteps), jnp.integer):
-        raise ValueError(f"timesteps: expected an integer dtype, found {jnp.result_type(timesteps)}")
+    _check_kind("timesteps", timesteps, jnp.integer, "an integer")
 
 
 # ----------------------------------------------------------------------------------- embedders
@@ -391,7 +392,7 @@ class MLAPolicy(nn.Module):
            real prefix tokens, as in the full sequence. No k/v is copied r times; gradients reach
            the prefix through the cache's k/v.
 
-        Returns a :class:`PolicyOutput` with ``eps`` f32[B, r, H, D]; the block features and
+        Returns a :class:`PolicyOutput` with ``prediction`` f32[B, r, H, D]; the block features and
         ``point_centers`` are the prefix pass's (B rows); ``last_hidden`` / ``token_mask`` are
         copy 0's full sequence (prefix pass + copy 0's suffix), [B, seq_len, ...] as ``__call__``.
         """

@@ -36,17 +36,18 @@ def split_episodes(traj, done_phase: int, seeds: np.ndarray, task, *, wrist: boo
     """Host-side numpy episodes from a batched ``ExpertTrajectory``; failures come back as ``None``.
 
     An episode ends at the first step where the expert is in its ``done`` phase (that step,
-    whose action holds still, is the last one kept) or at the horizon.
+    whose action holds still, is the last one kept) or at the horizon (``experts.base.episode_cut``).
     """
+    from mla_jax.sim.experts.base import episode_cut
+
     phase = np.asarray(traj.phase)
     success = np.asarray(traj.success)
     obs = {k: np.asarray(getattr(traj.observation, k)) for k in _OBS_KEYS if wrist or k != "wrist_image"}
     action = np.asarray(traj.action)
     episodes = []
     for i in range(phase.shape[0]):
-        reached = np.nonzero(phase[i] == done_phase)[0]
-        end = int(reached[0]) + 1 if reached.size else phase.shape[1]
-        if not (reached.size and success[i, end - 1]):
+        end, ok = episode_cut(phase[i], success[i], done_phase)
+        if not ok:
             episodes.append(None)
             continue
         episodes.append(

@@ -97,7 +97,7 @@ def default_config(stage: str) -> ml_collections.ConfigDict:
     c.optimizer.b2 = 0.999
     c.optimizer.grad_clip = 1.0
     # > 0: keep an exponential moving average of the weights (warmed up, see training.state.ema_decay_at),
-    # saved beside them; evaluation and serving then run the average.
+    # saved beside them; evaluation then runs the average.
     c.optimizer.ema_decay = 0.0
     c.optimizer.freeze = ""  # regex over '/'-joined parameter paths, e.g. 'policy/.*image_tokenizer'
 

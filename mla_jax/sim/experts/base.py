@@ -64,9 +64,7 @@ class Expert:
         return self.num_phases - 1
 
 
-def wrap_angle(x: jax.Array) -> jax.Array:
-    """Angle(s) wrapped to [-pi, pi)."""
-    return (x + jnp.pi) % (2 * jnp.pi) - jnp.pi
+wrap_angle = control.wrap_angle  # angle(s) wrapped to [-pi, pi)
 
 
 def wrap_half(x: jax.Array) -> jax.Array:
@@ -168,6 +166,18 @@ def make_expert_rollout(env: RigEnv, expert: Expert, num_steps: int, *, observe:
     return run
 
 
+def episode_cut(phase, success, done_phase: int) -> tuple[int, bool]:
+    """Where one expert episode ends and whether it counts: ``(end, ok)`` for its ``phase`` i[T]
+    and ``success`` bool[T] (numpy). It ends at the first step in the ``done`` phase (that step,
+    whose action holds still, is the last one kept) or at the horizon; it is ok when the done
+    phase was reached with the task succeeded at that step."""
+    import numpy as np
+
+    reached = np.nonzero(phase == done_phase)[0]
+    end = int(reached[0]) + 1 if reached.size else len(phase)
+    return end, bool(reached.size and success[end - 1])
+
+
 def expert_episodes(traj: ExpertTrajectory, done_phase: int, *, successful_only: bool = True) -> list:
     """Host-side numpy episodes of a batched ``ExpertTrajectory`` recorded with observations
     (``make_expert_rollout(..., observe=True)``, rendered or not), cut as ``make_demos`` cuts
@@ -189,13 +199,11 @@ def expert_episodes(traj: ExpertTrajectory, done_phase: int, *, successful_only:
     tactile = np.asarray(traj.observation.tactile)
     joint_vel = np.asarray(traj.observation.joint_vel)
     action = np.asarray(traj.action)
-    b, t = phase.shape
+    b = phase.shape[0]
     arms = state.shape[-1] // 7
     out = []
     for i in range(b):
-        reached = np.nonzero(phase[i] == done_phase)[0]
-        end = int(reached[0]) + 1 if reached.size else t
-        ok = bool(reached.size and success[i, end - 1])
+        end, ok = episode_cut(phase[i], success[i], done_phase)
         if successful_only and not ok:
             continue
         out.append({
