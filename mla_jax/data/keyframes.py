@@ -45,6 +45,7 @@ from typing import Optional
 
 import numpy as np
 
+from mla_jax.data.actions import wrap_angle
 from mla_jax.data.config import KeyframeConfig
 
 
@@ -151,7 +152,7 @@ def rig_events(
         step = np.zeros((t, arms))
         turn = np.zeros((t, arms))
         step[1:] = np.linalg.norm(np.diff(per_arm[..., 0:3], axis=0), axis=-1)
-        turn[1:] = np.abs(_wrap(np.diff(per_arm[..., 3:6], axis=0))).max(axis=-1)
+        turn[1:] = np.abs(wrap_angle(np.diff(per_arm[..., 3:6], axis=0))).max(axis=-1)
         at_rest = (step < config.rest_speed) & (turn < config.rest_rot_speed)
         # motion in units of the 'moving' thresholds: > 1 is moving
         motion = np.maximum(step / max(config.move_speed, 1e-12), turn / max(config.move_rot_speed, 1e-12))
@@ -186,10 +187,6 @@ def rig_events(
     if split:
         return events
     return np.any(np.stack(list(events.values())), axis=0)
-
-
-def _wrap(x: np.ndarray) -> np.ndarray:
-    return (x + np.pi) % (2 * np.pi) - np.pi
 
 
 def event_frames(phase: np.ndarray) -> np.ndarray:

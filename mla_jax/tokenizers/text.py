@@ -177,11 +177,16 @@ class TextTokenizer:
 
     # ------------------------------------------------------------------ serialisation
 
-    def to_json(self) -> str:
-        """Self-contained JSON (a SentencePiece model is embedded as base64)."""
+    def _header(self) -> dict:
+        """What ``to_json`` and ``save`` both record: format, kind and a non-default prompt."""
         data = {"format": _FORMAT, "version": 1, "kind": self.kind}
         if self.prompt_template != PROMPT_TEMPLATE:
             data["prompt_template"] = self.prompt_template
+        return data
+
+    def to_json(self) -> str:
+        """Self-contained JSON (a SentencePiece model is embedded as base64)."""
+        data = self._header()
         if self._proto is not None:
             data["model_proto_base64"] = base64.b64encode(self._proto).decode("ascii")
         return json.dumps(data)
@@ -200,9 +205,7 @@ class TextTokenizer:
         """Writes ``tokenizer.json`` (and ``tokenizer.model`` for SentencePiece) into ``directory``."""
         directory = pathlib.Path(directory)
         directory.mkdir(parents=True, exist_ok=True)
-        data = {"format": _FORMAT, "version": 1, "kind": self.kind}
-        if self.prompt_template != PROMPT_TEMPLATE:
-            data["prompt_template"] = self.prompt_template
+        data = self._header()
         if self._proto is not None:
             (directory / _MODEL_NAME).write_bytes(self._proto)
             data["model_file"] = _MODEL_NAME
