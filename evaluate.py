@@ -37,8 +37,9 @@ import jax
 import numpy as np
 from tqdm import tqdm
 
-from mla_jax.evaluation import report as report_lib
 from mla_jax.compile_cache import enable_compile_cache
+from mla_jax.errors import report_user_errors
+from mla_jax.evaluation import report as report_lib
 from mla_jax.evaluation import rollout, video
 from mla_jax.model import diffusion
 
@@ -91,20 +92,20 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 
 def load_bundle(checkpoint: pathlib.Path, task_name: str, ema: bool = True) -> rollout.PolicyBundle:
-    from mla_jax.training.checkpoints import load_policy_checkpoint
+    from mla_jax.training.checkpoints import CheckpointError, load_policy_checkpoint
 
     ckpt = load_policy_checkpoint(checkpoint, ema=ema)
     if ckpt.ema:
         print(f"{checkpoint}: running the moving average of the weights (--no-ema for the raw ones)", file=sys.stderr)
     stats = ckpt.statistics
     if ckpt.tokenizer is None:
-        raise ValueError(f"checkpoint {checkpoint} carries no text tokenizer")
+        raise CheckpointError(f"checkpoint {checkpoint} carries no text tokenizer")
     dataset_stats = None
     if stats:
         dataset_stats = stats.get(f"mla_rig_{task_name}")
         if dataset_stats is None:
             if len(stats) != 1:
-                raise ValueError(
+                raise CheckpointError(
                     f"checkpoint {checkpoint} has statistics for {sorted(stats)}, none for task {task_name!r}"
                 )
             dataset_stats = next(iter(stats.values()))
@@ -125,9 +126,11 @@ def controller_for(args, task, env, batch: int) -> tuple[rollout.Controller, str
     """The task's controller and its execution mode ('chunks' or 'keyframes')."""
     if args.expert:
         return rollout.expert_controller(env), "chunks"
+    from mla_jax.training.checkpoints import CheckpointMismatchError
+
     bundle = load_bundle(args.checkpoint, task.name, ema=not args.no_ema)
     if bundle.config.num_arms != env.num_arms:
-        raise ValueError(
+        raise CheckpointMismatchError(
             f"checkpoint model has num_arms={bundle.config.num_arms}, task {task.name!r} has {env.num_arms}"
         )
     if args.timestep_spacing:
@@ -194,6 +197,7 @@ def evaluate_task(args, name: str, out_dir: pathlib.Path) -> tuple[report_lib.Ta
     return result, speed
 
 
+@report_user_errors
 def main(argv=None) -> int:
     args = parse_args(argv)
     enable_compile_cache()

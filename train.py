@@ -17,6 +17,7 @@ from absl import logging as absl_logging
 from ml_collections import config_flags
 
 from mla_jax.compile_cache import enable_compile_cache
+from mla_jax.errors import report_user_errors
 from mla_jax.training.loop import train
 
 _CONFIG = config_flags.DEFINE_config_file("config", "configs/sft.py", "training config file")
@@ -25,15 +26,21 @@ _CONFIG = config_flags.DEFINE_config_file("config", "configs/sft.py", "training 
 log = logging.getLogger("mla_jax.train")
 
 
+@report_user_errors
+def _train() -> int:
+    enable_compile_cache()
+    result = train(_CONFIG.value)
+    log.info("finished at step %d: %s", result["step"], {k: round(v, 5) for k, v in result["metrics"].items()})
+    return 0
+
+
 def main(argv):
     del argv
     # Our own progress at INFO; libraries (orbax, absl, TensorFlow) only when they warn.
     absl_logging.set_verbosity(absl_logging.WARNING)
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s", force=True)
     logging.getLogger("mla_jax").setLevel(logging.INFO)
-    enable_compile_cache()
-    result = train(_CONFIG.value)
-    log.info("finished at step %d: %s", result["step"], {k: round(v, 5) for k, v in result["metrics"].items()})
+    return _train()
 
 
 if __name__ == "__main__":

@@ -81,6 +81,7 @@ def main(argv=None) -> int:
     p.add_argument("--width", type=int, default=512)
     p.add_argument("--steps", type=int, default=10000)
     p.add_argument("--batch", type=int, default=256)
+    p.add_argument("--lr", type=float, default=1e-3, help="peak learning rate (cosine decay to 0)")
     p.add_argument("--horizon", type=int, default=8)
     p.add_argument("--execute", type=int, default=4)
     p.add_argument("--ddim-steps", type=int, default=4)
@@ -100,7 +101,7 @@ def main(argv=None) -> int:
     net = Denoiser(args.width, ys.shape[1], with_noise=not regression)
     schedule = diffusion.make_schedule(100)
     params = net.init(jax.random.key(0), xs[:1], ys[:1], jnp.zeros((1,)))
-    tx = optax.adamw(optax.cosine_decay_schedule(1e-3, args.steps), weight_decay=1e-4)
+    tx = optax.adamw(optax.cosine_decay_schedule(args.lr, args.steps), weight_decay=1e-4)
     opt_state = tx.init(params)
 
     def loss_fn(params, key):
@@ -153,7 +154,8 @@ def main(argv=None) -> int:
     successes = successes[: args.episodes]
     low, high = wilson_interval(int(sum(successes)), len(successes))
     print(json.dumps({"task": task, "prediction": args.prediction, "spacing": args.spacing, "clip": not args.no_clip,
-                      "norm": args.norm, "width": args.width, "steps": args.steps, "final_loss": float(loss),
+                      "norm": args.norm, "width": args.width, "steps": args.steps,
+                      "batch": args.batch, "lr": args.lr, "final_loss": float(loss),
                       "train_s": round(train_s, 1), "successes": int(sum(successes)), "episodes": len(successes),
                       "wilson95": [round(low, 3), round(high, 3)]}))
     return 0

@@ -62,7 +62,8 @@ def test_kill9_then_resume_sees_the_same_batches(tmp_path):
 
 
 @pytest.mark.slow
-def test_sigterm_saves_before_exit(tmp_path):
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
+def test_stop_signal_saves_before_exit(tmp_path, signum):
     run = tmp_path / "run"
     proc = subprocess.Popen(_train_cmd(run, 10_000, 1_000), cwd=REPO)
     try:
@@ -71,7 +72,7 @@ def test_sigterm_saves_before_exit(tmp_path):
         while not (run / "metrics.jsonl").exists() or not (run / "metrics.jsonl").read_text():
             assert proc.poll() is None and time.time() - t < 900
             time.sleep(0.5)
-        proc.send_signal(signal.SIGTERM)
+        proc.send_signal(signum)
         assert proc.wait(timeout=300) == 0
     finally:
         if proc.poll() is None:

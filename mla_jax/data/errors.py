@@ -3,8 +3,10 @@ from __future__ import annotations
 
 from typing import Optional
 
+from mla_jax.errors import UserError
 
-class DataError(ValueError):
+
+class DataError(UserError, ValueError):
     """Malformed or unexpected data, located by dataset, episode, step and key.
 
     The message always starts with the location so that a failure deep inside a

@@ -36,6 +36,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import logging
 import os
 import pathlib
 from typing import Any, Dict, Mapping, Optional
@@ -45,6 +46,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from mla_jax.types import ACTION_DIM_PER_ARM
+
+log = logging.getLogger(__name__)
 
 EPS = 1e-8
 STATE_MARGIN = 0.1  # fraction of the data's range added below its min and above its max (states)
@@ -230,10 +233,16 @@ def default_cache_dir() -> pathlib.Path:
 
 
 def read_cached(cache_dir: pathlib.Path, name: str, key: str) -> Optional[DatasetStatistics]:
+    """The cached statistics, or None when absent or unreadable (a damaged cache file is a miss,
+    with a warning: the statistics are recomputed and the file rewritten)."""
     path = pathlib.Path(cache_dir) / f"{name}_{key}.json"
     if not path.exists():
         return None
-    return DatasetStatistics.from_json(json.loads(path.read_text()))
+    try:
+        return DatasetStatistics.from_json(json.loads(path.read_text()))
+    except (OSError, ValueError, KeyError, TypeError) as error:
+        log.warning("statistics cache file %s is unreadable (%s); recomputing", path, error)
+        return None
 
 
 def write_cached(cache_dir: pathlib.Path, name: str, stats: DatasetStatistics) -> pathlib.Path:

@@ -105,7 +105,7 @@ def _compute_statistics(config, ds_cfg, builder, split, key) -> DatasetStatistic
     acts: List[np.ndarray] = []
     states: List[np.ndarray] = []
     episodes = 0
-    for raw in reader.numpy_episodes(ds):
+    for raw in reader.numpy_episodes(ds, dataset=ds_cfg.name):
         ep = _standardize(raw, ds_cfg.name, spec, config.privileged_state)
         _, actions, mask, _ = anchors_and_actions(ep, opts)
         acts.append(actions[:, 0][mask[:, 0]])
@@ -289,6 +289,9 @@ def _batches(ds: tf.data.Dataset, tokenizer, config: DataConfig, stage: str, err
         except tf.errors.OpError as e:
             if errors:
                 raise errors[0] from None
+            if isinstance(e, tf.errors.DataLossError):
+                names = ",".join(d.name for d in config.datasets)
+                raise DataError(f"corrupted TFRecord data: {reader.op_message(e)}", dataset=names) from None
             raise
         yield to_batch(b, tokenizer, config.max_text_len, stage, truncate=config.truncate_text)
 

@@ -7,6 +7,7 @@ open-shaped by the dataset can still differ between episodes, which standardizat
 """
 from __future__ import annotations
 
+import json
 import os
 import pathlib
 from typing import Iterable, Optional
@@ -17,6 +18,7 @@ import tensorflow_datasets as tfds
 from mla_jax.data.errors import DataError
 
 _MAX_STEPS = 1 << 20
+_TFRECORD_FRAMING = 16  # bytes around each record: length (8), its CRC (4), the data's CRC (4)
 
 
 def quiet_tensorflow() -> None:
@@ -34,7 +36,40 @@ def open_builder(path: str, dataset: str):
     p = pathlib.Path(path)
     if not (p / "dataset_info.json").exists():
         raise DataError(f"no TFDS dataset at {path} (dataset_info.json missing)", dataset=dataset)
+    check_shards(p, dataset)
     return tfds.builder_from_directory(str(p))
+
+
+def check_shards(path, dataset: str) -> None:
+    """Every shard ``dataset_info.json`` lists exists and none is shorter than it records.
+
+    A TFRecord file holds its records' bytes (``numBytes``) plus 16 bytes of framing per record,
+    so a shard cut short (a copy or a writer killed midway) is found here, before any is read;
+    damage inside a record is caught by TFRecord's checksums when it is read (``numpy_episodes``).
+    """
+    p = pathlib.Path(path)
+    try:
+        info = json.loads((p / "dataset_info.json").read_text())
+    except (OSError, json.JSONDecodeError) as error:
+        raise DataError(f"{p / 'dataset_info.json'} is unreadable: {error}", dataset=dataset) from None
+    for split in info.get("splits", []):
+        lengths = [int(n) for n in split.get("shardLengths", [])]
+        if not lengths or info.get("fileFormat", "tfrecord") != "tfrecord":
+            continue
+        template = split.get("filepathTemplate", "{DATASET}-{SPLIT}.{FILEFORMAT}-{SHARD_X_OF_Y}")
+        files = [p / template.replace("{DATASET}", info.get("name", dataset)).replace("{SPLIT}", split["name"])
+                 .replace("{FILEFORMAT}", "tfrecord").replace("{SHARD_X_OF_Y}", f"{i:05d}-of-{len(lengths):05d}")
+                 for i in range(len(lengths))]
+        missing = [f.name for f in files if not f.is_file()]
+        if missing:
+            raise DataError(f"split {split['name']!r} is missing shard file(s) {missing} in {p}", dataset=dataset)
+        if "numBytes" in split:
+            expected = int(split["numBytes"]) + _TFRECORD_FRAMING * sum(lengths)
+            found = sum(f.stat().st_size for f in files)
+            if found < expected:
+                raise DataError(f"split {split['name']!r}: its shard files in {p} hold {found} bytes, "
+                                f"dataset_info.json records {expected}: truncated (copy or write cut short)",
+                                dataset=dataset)
 
 
 def shard_split(split: str, process_index: int, process_count: int) -> str:
@@ -126,10 +161,28 @@ def _put(tree: dict, key: str, value) -> None:
     tree[parts[-1]] = value
 
 
-def numpy_episodes(ds: tf.data.Dataset, limit: Optional[int] = None):
-    """Iterates an ``episode_dataset`` as numpy dicts (episode_id decoded to str)."""
-    for i, ep in enumerate(ds.as_numpy_iterator()):
-        if limit is not None and i >= limit:
+def numpy_episodes(ds: tf.data.Dataset, limit: Optional[int] = None, *, dataset: str = "?"):
+    """Iterates an ``episode_dataset`` as numpy dicts (episode_id decoded to str).
+
+    Damaged records (TFRecord checksum or length errors) raise a :class:`DataError` naming
+    ``dataset`` and how many episodes had been read; nothing after them is read.
+    """
+    it = ds.as_numpy_iterator()
+    i = 0
+    while limit is None or i < limit:
+        try:
+            ep = next(it)
+        except StopIteration:
             return
+        except tf.errors.DataLossError as error:
+            raise DataError(f"corrupted TFRecord data after {i} episode(s): "
+                            f"{op_message(error)}", dataset=dataset) from None
         ep["episode_id"] = ep["episode_id"].decode() if isinstance(ep["episode_id"], bytes) else str(ep["episode_id"])
         yield ep
+        i += 1
+
+
+def op_message(error: tf.errors.OpError) -> str:
+    """TF's message without its '{{function_node ...}}' prefix and op suffix."""
+    text = error.message.split("}}")[-1].split("[Op:")[0]
+    return " ".join(text.split()).strip(" '") or type(error).__name__

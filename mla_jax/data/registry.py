@@ -19,6 +19,8 @@ import dataclasses
 import re
 from typing import Optional, Tuple
 
+from mla_jax.errors import UnknownNameError
+
 
 @dataclasses.dataclass(frozen=True)
 class DatasetSpec:
@@ -167,7 +169,7 @@ def get_spec(name: str) -> DatasetSpec:
     try:
         return REGISTRY[name]
     except KeyError:
-        raise KeyError(
+        raise UnknownNameError(
             f"unknown dataset {name!r}: not 'mla_rig_<task>' and not in mla_jax.data.registry "
             f"(known: {sorted(REGISTRY)})"
         ) from None

@@ -18,6 +18,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, Mapping, Optional
 
+from mla_jax.errors import UnknownNameError
 from mla_jax.model.diffusion import PREDICTION_TYPES, TIMESTEP_SPACINGS
 from mla_jax.model.presets import LlamaConfig, preset
 from mla_jax.types import ACTION_DIM_PER_ARM, STATE_DIM_PER_ARM
@@ -200,7 +201,7 @@ def mla_config(name: str, *, llama_overrides: Optional[Mapping[str, Any]] = None
     ``llama=`` in ``overrides`` replaces it outright.
     """
     if name not in _PRESETS:
-        raise KeyError(f"unknown MLA preset {name!r}; choose one of {PRESET_NAMES}")
+        raise UnknownNameError(f"unknown MLA preset {name!r}; choose one of {PRESET_NAMES}")
     fields = {f.name for f in dataclasses.fields(MLAConfig)}
     unknown = sorted(set(overrides) - fields)
     if unknown:

@@ -20,6 +20,8 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, Mapping, Optional
 
+from mla_jax.errors import UnknownNameError
+
 _DTYPES = ("float32", "bfloat16")
 
 
@@ -124,7 +126,7 @@ PRESET_NAMES = tuple(_PRESETS)
 def preset(name: str, **overrides: Any) -> LlamaConfig:
     """The named config (``tiny``, ``small``, ``7b``), optionally with fields overridden."""
     if name not in _PRESETS:
-        raise KeyError(f"unknown LLaMA preset {name!r}; choose one of {PRESET_NAMES}")
+        raise UnknownNameError(f"unknown LLaMA preset {name!r}; choose one of {PRESET_NAMES}")
     return LlamaConfig(**{**_PRESETS[name], **overrides})
 
 

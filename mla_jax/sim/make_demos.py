@@ -20,6 +20,8 @@ from typing import Iterator, Optional
 
 import numpy as np
 
+from mla_jax.errors import report_user_errors
+
 _OBS_KEYS = (
     "image", "wrist_image", "depth", "point_cloud", "tactile", "state",
     "joint_pos", "joint_vel", "fingertip_pos", "intrinsics", "extrinsics", "object_pose",
@@ -148,6 +150,7 @@ def generate_demos(task_name: str, num_episodes: int, out_dir, *, batch_size: in
     return summary
 
 
+@report_user_errors
 def main(argv=None) -> int:
     from mla_jax.sim.tasks import TASK_NAMES
 

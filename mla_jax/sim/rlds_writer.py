@@ -19,7 +19,8 @@ Layout (one TFDS example is one episode; ``A`` arms, ``H x W`` camera, ``N`` poi
   ``reward`` f32, ``discount`` f32, ``is_first`` / ``is_last`` / ``is_terminal`` bool.
 
 Datasets are written into a hidden temporary directory beside the target and renamed into
-place at the end, so an interrupted run never leaves a half-written dataset behind.
+place at the end, so an interrupted run never leaves a half-written dataset behind; the next
+write of the same dataset deletes what a killed writer left (``remove_stale_temporaries``).
 """
 from __future__ import annotations
 
@@ -186,7 +187,8 @@ def write_rlds_dataset(
             info._metadata = _layout_metadata(stats, metadata, image_hw, num_arms, num_points, num_objects)
             return info
 
-    tmp_root = Path(tempfile.mkdtemp(prefix=f".{name}.tmp-", dir=out_dir))
+    remove_stale_temporaries(Path(out_dir), name)
+    tmp_root = Path(tempfile.mkdtemp(prefix=f".{name}.tmp-{os.getpid()}-", dir=out_dir))
     try:
         builder = _RigBuilder(
             name=name,
@@ -212,6 +214,30 @@ def write_rlds_dataset(
     finally:
         shutil.rmtree(tmp_root, ignore_errors=True)
     return final
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's live process
+        return True
+    return True
+
+
+def remove_stale_temporaries(out_dir: Path, name: str) -> list[Path]:
+    """Deletes the temporary folders that killed writers of dataset ``name`` left in ``out_dir``
+    (``.<name>.tmp-<pid>-*`` whose process is gone; a live writer's folder is left alone)."""
+    removed = []
+    if not out_dir.is_dir():
+        return removed
+    for tmp in out_dir.glob(f".{name}.tmp-*"):
+        m = re.fullmatch(rf"\.{re.escape(name)}\.tmp-(\d+)-.*", tmp.name)
+        if tmp.is_dir() and m and not _pid_alive(int(m.group(1))):
+            shutil.rmtree(tmp, ignore_errors=True)
+            removed.append(tmp)
+    return removed
 
 
 def _layout_metadata(stats, metadata, image_hw, num_arms, num_points, num_objects):

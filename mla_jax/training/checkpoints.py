@@ -11,22 +11,82 @@ A workdir holds ``checkpoints/<step>/`` with these items:
 
 ``config.json`` and ``dataset_statistics.json`` are also written at the workdir's top level for
 people to read.
+
+Faults: orbax commits a step atomically (a save killed midway leaves only a temporary folder that
+is never listed), so the steps listed are whole unless a file was damaged afterwards. Resuming
+(:meth:`Checkpointer.restore_newest_good`) restores the newest step that reads back completely and
+moves damaged newer steps aside to ``<workdir>/corrupt_checkpoints/`` (kept, not deleted), each
+with a warning naming the step and the error; a checkpoint that reads back fine but does not fit
+the model (a changed config) is a :class:`CheckpointMismatchError` naming the parameter, never a
+reason to fall back. Readers for inference (:func:`read_checkpoint`) raise :class:`CheckpointError`
+naming the step folder and the unreadable item.
 """
 from __future__ import annotations
 
 import dataclasses
 import importlib
 import json
+import logging
 import pathlib
+import shutil
 from typing import Any, Optional
 
 import jax
 import orbax.checkpoint as ocp
 
+from mla_jax.errors import MissingPathError, UserError
 from mla_jax.model.config import MLAConfig
+
+log = logging.getLogger(__name__)
 
 META_VERSION = 1
 ITEMS = ("params", "train", "meta", "ema")
+
+
+CORRUPT_DIR = "corrupt_checkpoints"
+
+
+class CheckpointError(UserError, ValueError):
+    """A checkpoint that cannot be read: the message names the step folder and the item."""
+
+
+class CheckpointMismatchError(CheckpointError):
+    """A readable checkpoint whose arrays do not fit the model being built (a changed config)."""
+
+
+def _first_line(error: BaseException, limit: int = 300) -> str:
+    """The first line of the root cause's message (orbax wraps TensorStore's precise error, e.g.
+    'OUT_OF_RANGE: Error reading "opt_state..."', in generic ones)."""
+    seen = [error]
+    while (seen[-1].__cause__ or seen[-1].__context__) is not None and len(seen) < 20:
+        seen.append(seen[-1].__cause__ or seen[-1].__context__)
+    root = seen[-1]
+    text = next((line.strip() for line in str(root).splitlines() if line.strip()), type(root).__name__)
+    return text if len(text) <= limit else text[:limit] + "..."
+
+
+def _key_name(entry) -> str:
+    for attr in ("key", "idx", "name"):
+        if hasattr(entry, attr):
+            return str(getattr(entry, attr))
+    return str(entry)
+
+
+def leaf_shapes(tree) -> dict[str, tuple]:
+    """``{'a/b/0/c': shape}`` for every array leaf (orbax metadata or arrays; optax states' named
+    fields and the dict keys orbax stores them under give the same names)."""
+    flat = jax.tree_util.tree_flatten_with_path(tree)[0]
+    return {"/".join(_key_name(k) for k in path): tuple(leaf.shape) for path, leaf in flat
+            if hasattr(leaf, "shape")}
+
+
+def compare_shapes(stored: dict, wanted: dict, item: str) -> list[str]:
+    """Human-readable differences between two :func:`leaf_shapes` maps (at most 5 + a count)."""
+    problems = [f"{item}/{k}: checkpoint {stored[k]}, model {wanted[k]}"
+                for k in sorted(set(stored) & set(wanted)) if stored[k] != wanted[k]]
+    problems += [f"{item}/{k}: in the model, not in the checkpoint" for k in sorted(set(wanted) - set(stored))]
+    problems += [f"{item}/{k}: in the checkpoint, not in the model" for k in sorted(set(stored) - set(wanted))]
+    return problems[:5] + ([f"... and {len(problems) - 5} more"] if len(problems) > 5 else [])
 
 
 def has_item(step_dir, name: str) -> bool:
@@ -91,6 +151,75 @@ class Checkpointer:
             items["ema"] = ocp.args.StandardSave(state.ema_params)
         return self.manager.save(step, args=ocp.args.Composite(**items), force=force)
 
+    def step_dir(self, step: int) -> pathlib.Path:
+        return self.workdir / "checkpoints" / str(step)
+
+    def check_compatible(self, step: int, abstract_state) -> None:
+        """Raises :class:`CheckpointMismatchError` when the stored arrays (read from orbax's
+        metadata, not the data) do not have the model's names and shapes, and
+        :class:`CheckpointError` when that metadata cannot be read."""
+        wanted = {"params": abstract_state.params,
+                  "train": {"step": abstract_state.step, "opt_state": abstract_state.opt_state,
+                            "rng": abstract_state.rng}}
+        problems = []
+        for item, target in wanted.items():
+            path = self.step_dir(step) / item
+            try:
+                with ocp.StandardCheckpointer() as reader:
+                    metadata = reader.metadata(path)
+            except Exception as error:  # orbax raises many types for unreadable files
+                raise CheckpointError(f"checkpoint {path}: cannot read the {item!r} metadata: "
+                                      f"{_first_line(error)}") from error
+            tree = getattr(metadata, "item_metadata", metadata)
+            problems += compare_shapes(leaf_shapes(tree), leaf_shapes(target), item)
+        if problems:
+            raise CheckpointMismatchError(
+                f"checkpoint {self.step_dir(step)} does not fit the model this config builds (was the "
+                f"model or optimizer config changed?): " + "; ".join(problems))
+
+    def restore_newest_good(self, abstract_state):
+        """-> ``(state, meta, step)`` of the newest step that restores completely, or None when the
+        workdir has no checkpoint. Newer steps that fail to read are moved to
+        ``<workdir>/corrupt_checkpoints/<step>`` with a warning; if none reads, nothing is moved
+        and a :class:`CheckpointError` lists each step's error."""
+        steps = sorted(self.manager.all_steps(), reverse=True)
+        failures = []
+        for step in steps:
+            try:
+                self.check_compatible(step, abstract_state)
+                state, meta = self.restore(step, abstract_state)
+                if "batches_consumed" not in meta:
+                    raise CheckpointError(f"checkpoint {self.step_dir(step)}: its meta has no 'batches_consumed'")
+            except CheckpointMismatchError:
+                raise
+            except Exception as error:  # a damaged step: try the one before it
+                reason = _first_line(error)
+                log.warning("checkpoint step %d in %s cannot be restored (%s); trying the previous step",
+                            step, self.workdir, reason)
+                failures.append((step, reason))
+                continue
+            for bad, reason in failures:
+                self._set_aside(bad, reason)
+            if failures:
+                self.manager.reload()
+            return state, meta, step
+        if failures:
+            raise CheckpointError(f"no checkpoint in {self.workdir / 'checkpoints'} restores: " + "; ".join(
+                f"step {s}: {r}" for s, r in failures))
+        return None
+
+    def _set_aside(self, step: int, reason: str) -> pathlib.Path:
+        target_root = self.workdir / CORRUPT_DIR
+        target_root.mkdir(exist_ok=True)
+        target = target_root / str(step)
+        n = 1
+        while target.exists():
+            target, n = target_root / f"{step}.{n}", n + 1
+        shutil.move(str(self.step_dir(step)), str(target))
+        (target / "WHY.txt").write_text(reason + "\n")
+        log.warning("moved the unreadable checkpoint step %d to %s", step, target)
+        return target
+
     def restore(self, step: int, abstract_state):
         """-> (state, meta); ``abstract_state`` gives the tree structure, shapes and shardings."""
         train = {"step": abstract_state.step, "opt_state": abstract_state.opt_state,
@@ -143,26 +272,31 @@ def _resolve(path) -> tuple[pathlib.Path, int]:
     """A workdir, its checkpoints/ folder or one step folder -> (checkpoints folder, step)."""
     path = pathlib.Path(path).expanduser().resolve()
     if not path.exists():
-        raise FileNotFoundError(f"checkpoint path {path} does not exist")
+        raise MissingPathError(f"checkpoint path {path} does not exist")
     if (path / "checkpoints").is_dir():
         path = path / "checkpoints"
     if path.name.isdigit() and (path / "meta").exists():
         return path.parent, int(path.name)
     steps = sorted(int(p.name) for p in path.iterdir() if p.name.isdigit() and (p / "meta").exists())
     if not steps:
-        raise FileNotFoundError(f"no finished checkpoint under {path} (expected <step>/meta)")
+        raise MissingPathError(f"no finished checkpoint under {path} (expected <step>/meta)")
     return path, steps[-1]
 
 
 def read_checkpoint(path, *, items=("params", "meta")) -> tuple[dict, int]:
     """Restores the named items of the latest (or the given) step without a target structure."""
     root, step = _resolve(path)
+    out = {}
     with ocp.CheckpointManager(root, item_names=ITEMS,
                                options=ocp.CheckpointManagerOptions(read_only=True)) as mgr:
-        args = {name: ocp.args.JsonRestore() if name == "meta" else ocp.args.StandardRestore()
-                for name in items}
-        out = mgr.restore(step, args=ocp.args.Composite(**args))
-    return {name: out[name] for name in items}, step
+        for name in items:  # one item at a time, so that an error names the unreadable one
+            arg = ocp.args.JsonRestore() if name == "meta" else ocp.args.StandardRestore()
+            try:
+                out[name] = mgr.restore(step, args=ocp.args.Composite(**{name: arg}))[name]
+            except Exception as error:  # orbax raises many types for damaged files
+                raise CheckpointError(f"checkpoint {root / str(step)}: cannot read item {name!r}: "
+                                      f"{_first_line(error)}") from error
+    return out, step
 
 
 def read_weights(path, *, ema: bool = True) -> tuple[dict, dict, int, bool]:

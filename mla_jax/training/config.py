@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import ml_collections
 
+from mla_jax.errors import ConfigError
+
 from mla_jax.model.config import MLAConfig, mla_config
 
 STAGES = ("pretrain", "sft", "post")
@@ -27,7 +29,7 @@ STAGE_INPUTS = {
 def default_config(stage: str) -> ml_collections.ConfigDict:
     """The defaults of ``stage`` ('pretrain' | 'sft' | 'post'); override with ``--config.x=y``."""
     if stage not in STAGES:
-        raise ValueError(f"unknown training stage {stage!r}; choose one of {STAGES}")
+        raise ConfigError(f"unknown training stage {stage!r}; choose one of {STAGES}")
     c = ml_collections.ConfigDict()
     c.stage = stage
     c.seed = 0
@@ -159,27 +161,27 @@ def model_config(config: ml_collections.ConfigDict) -> MLAConfig:
 def validate(config: ml_collections.ConfigDict) -> None:
     """Raises ValueError naming the offending key for settings that cannot work together."""
     if config.stage not in STAGES:
-        raise ValueError(f"config.stage={config.stage!r}; choose one of {STAGES}")
+        raise ConfigError(f"config.stage={config.stage!r}; choose one of {STAGES}")
     unknown = [i for i in config.inputs if i not in STAGE_INPUTS["sft"]]
     if unknown:
-        raise ValueError(f"config.inputs has unknown modalities {unknown}")
+        raise ConfigError(f"config.inputs has unknown modalities {unknown}")
     if config.loss.diffusion_repeats < 1:
-        raise ValueError(f"config.loss.diffusion_repeats must be >= 1, got {config.loss.diffusion_repeats}")
+        raise ConfigError(f"config.loss.diffusion_repeats must be >= 1, got {config.loss.diffusion_repeats}")
     if not isinstance(config.loss.get("shared_prefix", True), bool):
-        raise ValueError(f"config.loss.shared_prefix must be True or False, got {config.loss.shared_prefix!r}")
+        raise ConfigError(f"config.loss.shared_prefix must be True or False, got {config.loss.shared_prefix!r}")
     if config.optimizer.schedule not in ("constant", "cosine", "warmup_cosine"):
-        raise ValueError(f"config.optimizer.schedule={config.optimizer.schedule!r}")
+        raise ConfigError(f"config.optimizer.schedule={config.optimizer.schedule!r}")
     if not 0.0 <= float(config.optimizer.get("ema_decay", 0.0)) < 1.0:
-        raise ValueError(f"config.optimizer.ema_decay={config.optimizer.ema_decay!r} must be in [0, 1) (0: no average)")
+        raise ConfigError(f"config.optimizer.ema_decay={config.optimizer.ema_decay!r} must be in [0, 1) (0: no average)")
     if config.steps < 1 or config.batch_size < 1:
-        raise ValueError(f"config.steps ({config.steps}) and config.batch_size ({config.batch_size}) must be >= 1")
+        raise ConfigError(f"config.steps ({config.steps}) and config.batch_size ({config.batch_size}) must be >= 1")
     if config.data.action_source not in ("", "recorded", "keyframe"):
-        raise ValueError(f"config.data.action_source={config.data.action_source!r}; '', 'recorded' or 'keyframe'")
+        raise ConfigError(f"config.data.action_source={config.data.action_source!r}; '', 'recorded' or 'keyframe'")
     if config.data.anchors not in ("", "keyframes", "all"):
-        raise ValueError(f"config.data.anchors={config.data.anchors!r}; '', 'keyframes' or 'all'")
+        raise ConfigError(f"config.data.anchors={config.data.anchors!r}; '', 'keyframes' or 'all'")
     h, k = int(config.model.action_horizon), int(config.eval.execute_steps)
     if h < 1 or not 0 <= k <= h:
-        raise ValueError(f"config.eval.execute_steps={k} must be in [0, config.model.action_horizon={h}] "
+        raise ConfigError(f"config.eval.execute_steps={k} must be in [0, config.model.action_horizon={h}] "
                          "(0: half the horizon)")
     if config.model.dtype not in ("float32", "bfloat16"):
-        raise ValueError(f"config.model.dtype={config.model.dtype!r}; 'float32' or 'bfloat16'")
+        raise ConfigError(f"config.model.dtype={config.model.dtype!r}; 'float32' or 'bfloat16'")

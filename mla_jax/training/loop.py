@@ -95,14 +95,17 @@ def train(config: ml_collections.ConfigDict, *, policy: Optional[nn.Module] = No
     checkpointer = ckpt_lib.Checkpointer(config.workdir, keep=int(config.keep_checkpoints))
     params, init_report = built["params"], None
     start = 0
-    latest = checkpointer.latest_step() if config.resume else None
-    if latest is None and config.init_from:
-        params, init_report = _init_from(config.init_from, params, built["param_shardings"])
-    state = jax.jit(lambda p: create_state(p, tx, int(config.seed), uses_ema(config)),
-                    out_shardings=built["state_shardings"])(params)
-    if latest is not None:
+    restored = None
+    if config.resume:
         target = with_sharding(built["abstract_state"], built["state_shardings"])
-        state, meta = checkpointer.restore(latest, target)
+        restored = checkpointer.restore_newest_good(target)
+    if restored is None and config.init_from:
+        params, init_report = _init_from(config.init_from, params, built["param_shardings"])
+    if restored is None:
+        state = jax.jit(lambda p: create_state(p, tx, int(config.seed), uses_ema(config)),
+                        out_shardings=built["state_shardings"])(params)
+    else:
+        state, meta, _ = restored
         start = int(meta["batches_consumed"])
         log.info("resumed from %s at step %d", checkpointer.workdir, start)
 
@@ -118,10 +121,13 @@ def train(config: ml_collections.ConfigDict, *, policy: Optional[nn.Module] = No
     checkpointer.write_readable(meta(start))
     stop = {"signal": None}
 
-    def on_sigterm(signum, _frame):
+    def on_stop_signal(signum, _frame):
+        if stop["signal"] is not None and signum == signal.SIGINT:
+            raise KeyboardInterrupt  # a second Ctrl-C: stop now (the last saved step stays usable)
         stop["signal"] = signum
 
-    previous = signal.signal(signal.SIGTERM, on_sigterm)
+    # SIGTERM (a scheduler) and the first SIGINT (Ctrl-C) finish the step, save it and exit
+    previous = {s: signal.signal(s, on_stop_signal) for s in (signal.SIGTERM, signal.SIGINT)}
     end = int(config.steps) if stop_after is None else min(int(config.steps), int(stop_after))
     history, metrics = [], {}
     bar = None
@@ -160,7 +166,8 @@ def train(config: ml_collections.ConfigDict, *, policy: Optional[nn.Module] = No
         if step != checkpointer.latest_step():
             checkpointer.save(step, state, meta(step), force=True)
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
         if bar is not None:
             bar.close()
         checkpointer.close()

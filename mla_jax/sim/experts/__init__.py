@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import importlib
 
+from mla_jax.errors import UnknownNameError
+
 from mla_jax.sim.experts.base import (  # noqa: F401  (the package's public API)
     Expert,
     ExpertState,
@@ -38,5 +40,5 @@ def make_expert(env) -> Expert:
     """The scripted expert of ``env``'s task (looked up by the task's name)."""
     name = env.task.name
     if name not in EXPERT_MODULES:
-        raise KeyError(f"no scripted expert for task {name!r}; experts exist for {sorted(EXPERT_MODULES)}")
+        raise UnknownNameError(f"no scripted expert for task {name!r}; experts exist for {sorted(EXPERT_MODULES)}")
     return importlib.import_module(EXPERT_MODULES[name]).make_expert(env)

@@ -27,6 +27,8 @@ from __future__ import annotations
 
 import importlib
 
+from mla_jax.errors import UnknownNameError
+
 _TASKS = {
     "press_stamp": ("mla_jax.sim.tasks.press_stamp", "PressStamp"),
     "lift_fragile": ("mla_jax.sim.tasks.lift_fragile", "LiftFragile"),
@@ -40,6 +42,6 @@ TASK_NAMES = tuple(_TASKS)
 def get_task(name: str, **kwargs):
     """A fresh instance of task ``name`` (keyword arguments go to its constructor)."""
     if name not in _TASKS:
-        raise KeyError(f"unknown task {name!r}; valid names: {', '.join(TASK_NAMES)}")
+        raise UnknownNameError(f"unknown task {name!r}; valid names: {', '.join(TASK_NAMES)}")
     module, cls = _TASKS[name]
     return getattr(importlib.import_module(module), cls)(**kwargs)
