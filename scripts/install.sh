@@ -20,3 +20,14 @@ if [ -n "$extras" ]; then
 else
   python -m pip install -q -e .
 fi
+
+# The tests check our policy server against openpi's own client, which pins numpy < 2: it lives in
+# a virtual environment of its own (MLA_JAX_OPENPI_VENV), made once.
+if [ "$extras" = "test" ]; then
+  venv="${MLA_JAX_OPENPI_VENV:-$HOME/.cache/mla_jax/openpi-client-venv}"
+  if [ ! -x "$venv/bin/python" ] || ! "$venv/bin/python" -c "import openpi_client.websocket_client_policy" 2>/dev/null; then
+    python -m venv "$venv"
+    # (0.1.2 imports typing_extensions without declaring it)
+    "$venv/bin/python" -m pip install -q "openpi-client==0.1.2" typing_extensions
+  fi
+fi
