@@ -276,3 +276,37 @@ def test_unmodified_openpi_client_gets_actions_and_our_errors(server, policy, tm
     assert result["infer_ms"] > 0
     assert "observation/state: expected shape [7]" in result["error"]
     assert result["again_shape"] == [4, 7]
+
+
+@pytest.mark.slow  # compiles the fused evaluation and the client's rig loop: minutes on 2 CPUs
+def test_remote_rig_client_scores_what_the_fused_evaluator_scores(checkpoint, tmp_path):
+    """An untrained clean-chunk policy predicts exactly 0 (its last layer starts at zero), so its
+    actions are deterministic: the remote client and the fused evaluator must see the same episodes."""
+    import dataclasses
+
+    import evaluate
+    from mla_jax.evaluation import rollout
+    from mla_jax.serving.client import PolicyClient
+    from mla_jax.serving.rig_client import evaluate_remote
+    from mla_jax.sim.env import make_env
+    from mla_jax.sim.tasks import get_task
+
+    policy = ServedPolicy(checkpoint, max_batch=2)
+    policy.config = dataclasses.replace(policy.config, prediction_type="sample", clip_sample=True)
+    policy._model = type(policy._model)(policy.config)
+    srv, shutdown = _serving(policy, max_wait_ms=1.0)
+    try:
+        with PolicyClient(f"ws://127.0.0.1:{srv.port}") as client:
+            remote, _ = evaluate_remote(client, "press_stamp", episodes=2, batch=2, max_steps=12)
+    finally:
+        shutdown()
+    bundle = evaluate.load_bundle(checkpoint, "press_stamp")
+    bundle = dataclasses.replace(bundle, config=policy.config)
+    env = make_env(get_task("press_stamp"))
+    controller = rollout.mla_policy_controller(bundle, env.instruction, 2)
+    run = rollout.make_fused_evaluation(env, controller, 12)
+    root = jax.random.fold_in(jax.random.PRNGKey(0), sum(map(ord, "press_stamp")))
+    fused = run(jax.random.split(jax.random.fold_in(root, 0), 2), jax.random.fold_in(root, 10_000))
+    assert remote.per_episode_success == np.asarray(fused.success).tolist()
+    np.testing.assert_allclose(remote.per_episode_progress, np.asarray(fused.progress), atol=1e-4)
+    assert remote.per_episode_length == np.asarray(fused.length).tolist()
