@@ -22,6 +22,9 @@ PREDICTION=${PREDICTION:-sample}
 # DDIM timesteps: 'trailing' ({99, 74, 49, 24}) lifted that to 62%; an epsilon denoiser needs 'leading'.
 SPACING=${SPACING:-$([ "$PREDICTION" = epsilon ] && echo leading || echo trailing)}
 EMA=${EMA:-0.999}  # the moving average of the weights that evaluation runs (0: none)
+# Peak learning rate (warmup + cosine): an MLP denoiser on the privileged state went from 5 / 50
+# at 3e-4 to 23 / 50 at 1e-3 on the same batch and steps (README, "The training budget").
+LR=${LR:-1e-3}
 DEMOS=${DEMOS:-runs/ladder/demos}
 OUT=${OUT:-runs/ladder/${RUNG}_${TASK}}
 
@@ -35,7 +38,8 @@ common=(--config.workdir="$OUT/train" --config.steps="$STEPS" --config.batch_siz
         --config.data.dataset_dirs="$data" --config.data.action_source=recorded --config.data.anchors=all
         --config.model.action_horizon="$HORIZON" --config.model.prediction_type="$PREDICTION"
         --config.model.clip_sample="$([ "$PREDICTION" = epsilon ] && echo False || echo True)"
-        --config.model.timestep_spacing="$SPACING" --config.optimizer.ema_decay="$EMA")
+        --config.model.timestep_spacing="$SPACING" --config.optimizer.ema_decay="$EMA"
+        --config.optimizer.learning_rate="$LR")
 # (importing MuJoCo may print a notice first: the answer is the last line)
 arms=$(python -c "from mla_jax.sim.tasks import get_task; print(get_task('$TASK').num_arms)" 2>/dev/null | tail -n 1)
 case "$RUNG" in

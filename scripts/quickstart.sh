@@ -8,5 +8,5 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/install.sh
-RUNG=${RUNG:-privileged} TASK=${TASK:-press_stamp} STEPS=${STEPS:-6000} EVAL_EPISODES=${EVAL_EPISODES:-50} \
+RUNG=${RUNG:-privileged} TASK=${TASK:-press_stamp} STEPS=${STEPS:-10000} EVAL_EPISODES=${EVAL_EPISODES:-50} \
   OUT=${OUT:-runs/quickstart} bash scripts/ladder.sh --config.progress_bar=False "$@"
