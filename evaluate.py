@@ -92,34 +92,13 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 
 def load_bundle(checkpoint: pathlib.Path, task_name: str, ema: bool = True) -> rollout.PolicyBundle:
-    from mla_jax.training.checkpoints import CheckpointError, load_policy_checkpoint
+    """The checkpoint as a policy for ``task_name`` (its dataset's statistics), saying when it runs the EMA."""
+    from mla_jax.evaluation.bundle import load_policy_bundle
 
-    ckpt = load_policy_checkpoint(checkpoint, ema=ema)
-    if ckpt.ema:
+    bundle = load_policy_bundle(checkpoint, task=task_name, ema=ema)
+    if bundle.ema:
         print(f"{checkpoint}: running the moving average of the weights (--no-ema for the raw ones)", file=sys.stderr)
-    stats = ckpt.statistics
-    if ckpt.tokenizer is None:
-        raise CheckpointError(f"checkpoint {checkpoint} carries no text tokenizer")
-    dataset_stats = None
-    if stats:
-        dataset_stats = stats.get(f"mla_rig_{task_name}")
-        if dataset_stats is None:
-            if len(stats) != 1:
-                raise CheckpointError(
-                    f"checkpoint {checkpoint} has statistics for {sorted(stats)}, none for task {task_name!r}"
-                )
-            dataset_stats = next(iter(stats.values()))
-    return rollout.PolicyBundle(
-        config=ckpt.config,
-        params=ckpt.params,
-        action_bounds=None if dataset_stats is None else dataset_stats.action,
-        state_bounds=None if dataset_stats is None else dataset_stats.state,
-        tokenizer=ckpt.tokenizer,
-        inputs=ckpt.inputs,
-        execute_steps=rollout.resolve_execute_steps(ckpt.execute_steps, ckpt.config.action_horizon),
-        privileged_state=ckpt.privileged_state,
-        action_source=ckpt.action_source,
-    )
+    return bundle
 
 
 def controller_for(args, task, env, batch: int) -> tuple[rollout.Controller, str]:
@@ -160,12 +139,11 @@ def evaluate_task(args, name: str, out_dir: pathlib.Path) -> tuple[report_lib.Ta
     horizon = args.max_steps or env.episode_length
     run = rollout.make_fused_evaluation(env, controller, horizon, record=args.videos > 0)
     num_batches = -(-args.episodes // batch)
-    root = jax.random.fold_in(jax.random.PRNGKey(args.seed), sum(map(ord, name)))
     success, progress, length, timings = [], [], [], []
     for i in tqdm(range(num_batches), desc=name, unit="batch"):
-        keys = jax.random.split(jax.random.fold_in(root, i), batch)
+        keys, policy_key = rollout.evaluation_keys(args.seed, name, i, batch)
         start = time.perf_counter()
-        outcome = jax.block_until_ready(run(keys, jax.random.fold_in(root, 10_000 + i)))
+        outcome = jax.block_until_ready(run(keys, policy_key))
         timings.append(time.perf_counter() - start)
         take = min(batch, args.episodes - i * batch)
         success += np.asarray(outcome.success)[:take].tolist()
@@ -188,10 +166,10 @@ def evaluate_task(args, name: str, out_dir: pathlib.Path) -> tuple[report_lib.Ta
     }
     if args.baseline:
         loop = rollout.make_python_loop(env, controller, horizon)
-        keys = jax.random.split(jax.random.fold_in(root, 0), batch)
+        keys, policy_key = rollout.evaluation_keys(args.seed, name, 0, batch)
         loop(keys[:1], jax.random.PRNGKey(0))  # compiles every piece once
         start = time.perf_counter()
-        loop(keys, jax.random.fold_in(root, 10_000))
+        loop(keys, policy_key)
         loop_rate = batch / (time.perf_counter() - start)
         speed.update(python_loop_episodes_per_s=loop_rate, fused_over_loop=speed["episodes_per_s"] / loop_rate)
     return result, speed

@@ -12,7 +12,7 @@ making a small default set first if there is none.
 import logging
 
 import mla_jax  # noqa: F401  (XLA flags before jax is imported)
-from absl import app, flags
+from absl import app
 from absl import logging as absl_logging
 from ml_collections import config_flags
 

@@ -30,7 +30,7 @@ import optax
 from mla_jax.data import reader, standardize as std
 from mla_jax.data.registry import get_spec
 from mla_jax.evaluation.report import wilson_interval
-from mla_jax.evaluation.rollout import Controller, make_fused_evaluation
+from mla_jax.evaluation.rollout import Controller, evaluation_keys, make_fused_evaluation
 from mla_jax.model import diffusion
 from mla_jax.sim.env import make_env
 from mla_jax.sim.tasks import get_task
@@ -145,11 +145,9 @@ def main(argv=None) -> int:
 
     run = make_fused_evaluation(env, Controller(init=lambda b: None, act=act, observes=True, actions_per_call=k,
                                                 renders=False))
-    root = jax.random.fold_in(jax.random.PRNGKey(0), sum(map(ord, task)))  # evaluate.py's reset keys
     successes = []
     for i in range(-(-args.episodes // args.eval_batch)):
-        keys = jax.random.split(jax.random.fold_in(root, i), args.eval_batch)
-        out = run(keys, jax.random.fold_in(root, 10_000 + i))
+        out = run(*evaluation_keys(0, task, i, args.eval_batch))  # evaluate.py's episodes
         successes += np.asarray(out.success).tolist()
     successes = successes[: args.episodes]
     low, high = wilson_interval(int(sum(successes)), len(successes))

@@ -36,7 +36,6 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))  # evaluate
 
 import mla_jax  # noqa: E402,F401  (XLA flags before jax)
 import jax  # noqa: E402
-import numpy as np  # noqa: E402
 
 from mla_jax.evaluation import rollout  # noqa: E402
 from mla_jax.evaluation.mujoco_loop import _CSteppedEnv, run_mujoco_episode  # noqa: E402

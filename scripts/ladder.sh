@@ -56,7 +56,11 @@ case "$RUNG" in
           --config.model.modalities="('state',)" --config.inputs="('state',)"
           --config.data.privileged_state=True --config.loss.contrastive_weight=0) ;;
   full)
-    rung=(--config.model.preset="${PRESET:-rig}" --config.model.num_arms="$arms") ;;
+    # The token-level contrastive loss at the paper's weight 1 dominated the first 1.5k steps'
+    # gradients (global norm 3.5-5 against the diffusion loss's 0.2-0.5, under a clip at 1), so
+    # the action loss learned at a fraction of its rate; 0.1 puts the two on one scale.
+    rung=(--config.model.preset="${PRESET:-rig}" --config.model.num_arms="$arms"
+          --config.loss.contrastive_weight="${CONTRAST:-0.1}") ;;
   *) echo "unknown RUNG=$RUNG (privileged | full)" >&2; exit 2 ;;
 esac
 

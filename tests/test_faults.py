@@ -151,7 +151,6 @@ def test_damaged_statistics_cache_is_recomputed(tmp_path, caplog):
 
 
 def test_a_killed_writers_temporary_folder_is_removed_by_the_next_write(tmp_path):
-    from mla_jax.sim import rlds_writer
 
     dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
     stale = tmp_path / f".mla_rig_press_stamp.tmp-{int(dead.stdout)}-abc"

@@ -96,7 +96,7 @@ def test_batched_inference_equals_one_at_a_time_in_range(policy):
     requests = [policy.validate(policy.example_request(seed=i)) for i in range(3)]
     out = policy.infer(requests)
     assert out.shape == (3, 4, 7) and out.dtype == np.float32
-    bounds = policy.action_bounds
+    bounds = policy.bundle.action_bounds
     m = np.asarray(bounds.mask, bool)  # the gripper is not normalized
     assert m.sum() == 6 and np.all(out[..., m] >= bounds.lo[m] - 1e-6) and np.all(out[..., m] <= bounds.hi[m] + 1e-6)
     # padding to the bucket does not change a request's answer (same key -> same noise)
@@ -294,6 +294,7 @@ def test_remote_rig_client_scores_what_the_fused_evaluator_scores(checkpoint, tm
     policy = ServedPolicy(checkpoint, max_batch=2)
     policy.config = dataclasses.replace(policy.config, prediction_type="sample", clip_sample=True)
     policy._model = type(policy._model)(policy.config)
+    policy.bundle = dataclasses.replace(policy.bundle, config=policy.config)
     srv, shutdown = _serving(policy, max_wait_ms=1.0)
     try:
         with PolicyClient(f"ws://127.0.0.1:{srv.port}") as client:

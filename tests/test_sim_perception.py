@@ -8,7 +8,6 @@ cloud while it is approached, grasped and lifted.
 """
 import mla_jax  # noqa: F401
 import jax
-import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest

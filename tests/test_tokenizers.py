@@ -323,3 +323,28 @@ def test_bare_prompt_is_the_instruction_and_survives_serialisation(tmp_path):
     assert "prompt_template" not in TextTokenizer.byte_level().to_json()
     with pytest.raises(ValueError, match="prompt_template must contain"):
         TextTokenizer.byte_level(prompt_template="no slot")
+
+
+RIG_LIKE = ["lift the long box with both hands and keep it level", "gently lift the fragile box",
+            "press the stamp onto the paper"]
+
+
+def test_word_level_one_id_per_word_and_bytes_for_the_rest(tmp_path):
+    tok = TextTokenizer.word_level(RIG_LIKE)
+    assert tok.kind == "sentencepiece" and (tok.pad_id, tok.bos_id, tok.eos_id) == (0, 1, 2)
+    words = {w for s in RIG_LIKE for w in s.split()}  # 17 distinct words
+    assert tok.vocab_size == 4 + 256 + len(words)
+    ids, mask = tok.batch_encode(["Press the stamp onto the paper.", "lift the long box with both hands and keep it level"], 12)
+    assert mask.sum(1).tolist() == [6, 11]  # one token per word
+    assert ids[0, 1] == ids[0, 4]  # both "the"
+    assert all(i >= 4 + 256 for i in ids[mask])  # every word has its own piece, no bytes
+    # an unseen word falls back to its UTF-8 bytes and decodes back, nothing is unknown
+    (unseen,), (m,) = tok.batch_encode(["press the red cube"], 32)
+    assert tok.decode(unseen[m]) == "press the red cube"
+    assert 3 not in unseen[m].tolist()
+    # the same set of sentences in any order gives the same model; it survives serialisation
+    assert TextTokenizer.word_level(reversed(RIG_LIKE + RIG_LIKE[:1])).to_json() == tok.to_json()
+    tok.save(tmp_path)
+    assert TextTokenizer.load(tmp_path).encode("gently lift the fragile box") == tok.encode("gently lift the fragile box")
+    with pytest.raises(ValueError, match="at least one sentence"):
+        TextTokenizer.word_level([])

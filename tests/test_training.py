@@ -5,13 +5,10 @@ machinery in seconds; tests/test_training_policy.py runs the real MLAPolicy thro
 """
 import json
 import math
-import pathlib
 
 import jax
 import jax.numpy as jnp
-import ml_collections
 import numpy as np
-import optax
 import pytest
 
 from mla_jax.training import checkpoints, optimizer
@@ -143,7 +140,7 @@ def test_ema_decay_warmup_hand_formula():
 def test_ema_of_weights_resumes_and_is_what_inference_loads(tmp_path):
     cfg = lambda d: tiny_config("pretrain", tmp_path / d, **{"optimizer.ema_decay": 0.9})
     full = run(cfg("full"))
-    part = run(cfg("part"), stop_after=2)
+    run(cfg("part"), stop_after=2)
     rest = run(cfg("part"))
     ema, params = full["state"].ema_params, full["state"].params
     # the average is restored on resume, so an interrupted run averages the same weights

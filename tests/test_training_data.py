@@ -49,3 +49,20 @@ def test_missing_dataset_dir_is_named(tmp_path):
                                         "data.dataset_dirs": str(tmp_path / "nope" / "1.0.0")})
     with pytest.raises(FileNotFoundError, match="nope"):
         make_source(c, model_config(c))
+
+
+def test_rig_preset_tokenizer_is_word_level_and_fits_its_text_slots(tmp_path):
+    from mla_jax.errors import ConfigError
+    from mla_jax.training.config import model_config
+    from mla_jax.training.data import rig_instructions, text_tokenizer
+
+    c = tiny_config("sft", tmp_path, **{"model.preset": "rig"})
+    model = model_config(c)
+    tok = text_tokenizer(c, model)
+    lengths = [int(tok.batch_encode([i], model.max_text_len)[1].sum()) for i in rig_instructions()]
+    assert lengths == [len(i.split()) for i in rig_instructions()] and max(lengths) <= model.max_text_len == 16
+    c.data.tokenizer = "bytes"
+    assert text_tokenizer(c, model).kind == "byte_level"
+    c.data.tokenizer = "no_such_tokenizer"
+    with pytest.raises(ConfigError, match="config.data.tokenizer='no_such_tokenizer'"):
+        text_tokenizer(c, model)

@@ -1,10 +1,5 @@
 """The sharded train step equals the single-device one; multi-process runs equal one process."""
-import os
 import pathlib
-import socket
-import subprocess
-import sys
-import textwrap
 
 import jax
 import numpy as np

@@ -52,6 +52,7 @@ from mla_jax.sim.experts.base import move_action
 from mla_jax.types import Observation
 
 from mla_jax.data.normalization import Bounds, normalize, unnormalize
+from mla_jax.evaluation.bundle import PolicyBundle, resolve_execute_steps  # noqa: F401 (re-exported)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -160,28 +161,18 @@ def rig_to_model_observation(
     return obs if inputs is None else obs.keep_only(tuple(inputs))
 
 
-@dataclasses.dataclass(frozen=True)
-class PolicyBundle:
-    """What the evaluator needs from a checkpoint."""
+def policy_actions(model: MLAPolicy, bundle: PolicyBundle, params, rig: RigObservation, tokens: jax.Array,
+                   mask: jax.Array, key: jax.Array, num_steps: int) -> jax.Array:
+    """The policy's predicted chunks for a batch of rig observations: f32[B, H, A*7] in the
+    environment's units (unnormalized with the bundle's action bounds).
 
-    config: MLAConfig
-    params: dict
-    action_bounds: Optional[Bounds]
-    state_bounds: Optional[Bounds]
-    tokenizer: object  # mla_jax.tokenizers.TextTokenizer
-    inputs: Optional[tuple] = None  # modalities it was trained on (None: all of config.modalities)
-    execute_steps: int = 1  # actions of each predicted chunk executed before the next call
-    privileged_state: bool = False  # trained with the object poses appended to its state
-    action_source: str = ""  # what its actions are: 'keyframe' | 'recorded' ('' unknown; see resolve_execution)
-
-
-def resolve_execute_steps(execute_steps: Optional[int], action_horizon: int) -> int:
-    """The k actions of an H-step chunk to execute per call: ``execute_steps`` (0 or None: H // 2,
-    at least 1), checked to lie in [1, H]."""
-    k = int(execute_steps or max(1, action_horizon // 2))
-    if not 1 <= k <= action_horizon:
-        raise ValueError(f"execute_steps={k} must be in [1, action_horizon={action_horizon}]")
-    return k
+    tokens / mask: i32 / bool[B, max_text_len] instruction ids. ``params`` is passed apart from
+    the bundle so that callers can jit over it (the server) or close over it (the evaluator).
+    """
+    obs = rig_to_model_observation(rig, tokens, mask, bundle.config, bundle.state_bounds, bundle.inputs,
+                                   bundle.privileged_state)
+    normalized = sample_actions(model, params, obs, key, num_steps=num_steps)
+    return normalized if bundle.action_bounds is None else unnormalize(normalized, bundle.action_bounds)
 
 
 def mla_policy_controller(bundle: PolicyBundle, instruction: str, batch_size: Optional[int] = None,
@@ -203,16 +194,11 @@ def mla_policy_controller(bundle: PolicyBundle, instruction: str, batch_size: Op
     def act(carry, states: SimState, rig: RigObservation, key: jax.Array):
         del states
         b = rig.image.shape[0]
-        obs = rig_to_model_observation(rig, jnp.broadcast_to(tokens, (b,) + tokens.shape[1:]),
-                                       jnp.broadcast_to(mask, (b,) + mask.shape[1:]), cfg, bundle.state_bounds,
-                                       bundle.inputs, bundle.privileged_state)
-        normalized = sample_actions(model, bundle.params, obs, key, num_steps=num_steps)[:, :k]
-        if bundle.action_bounds is not None:
-            normalized = unnormalize(normalized, bundle.action_bounds)
-        return normalized, carry
+        chunk = policy_actions(model, bundle, bundle.params, rig, jnp.broadcast_to(tokens, (b,) + tokens.shape[1:]),
+                               jnp.broadcast_to(mask, (b,) + mask.shape[1:]), key, num_steps)
+        return chunk[:, :k], carry
 
-    seen = set(cfg.modalities) & set(bundle.inputs if bundle.inputs is not None else cfg.modalities)
-    renders = bool(seen & {"image", "point_cloud"})
+    renders = bool(set(bundle.used_inputs) & {"image", "point_cloud"})
     return Controller(init=lambda b: None, act=act, observes=True, actions_per_call=k, renders=renders)
 
 
@@ -242,6 +228,32 @@ def _num_calls(horizon: int, k: int) -> int:
     return -(-horizon // k)
 
 
+def evaluation_keys(seed: int, task_name: str, batch_index: int, batch: int) -> tuple[jax.Array, jax.Array]:
+    """(reset keys [batch], policy key) of evaluation batch ``batch_index`` of a task: the episodes
+    that evaluate.py, the remote rig client and the benches score (same seed, same episodes)."""
+    root = jax.random.fold_in(jax.random.PRNGKey(seed), sum(map(ord, task_name)))
+    return (jax.random.split(jax.random.fold_in(root, batch_index), batch),
+            jax.random.fold_in(root, 10_000 + batch_index))
+
+
+def make_control_step(env: RigEnv, horizon: int, *, record: bool = False):
+    """One batched control step for ``lax.scan``: ``(states, (action f32[B, D], t)) -> (states, outs)``
+    with outs = (success bool[B], progress f32[B]) after the step, plus (image, tactile) before it
+    when ``record``. Steps at ``t >= horizon`` leave the states unchanged (a chunk may overrun)."""
+    step_all = jax.vmap(env.step)
+
+    def control_step(states, inputs):
+        action, t = inputs
+        nxt = jax.lax.cond(t < horizon, lambda s: step_all(s, action), lambda s: s, states)
+        out = (jax.vmap(env.success)(nxt), jax.vmap(env.progress)(nxt))
+        if record:
+            rig = jax.vmap(env.observe)(states)
+            out = out + (rig.image, rig.tactile)
+        return nxt, out
+
+    return control_step
+
+
 def make_fused_evaluation(env: RigEnv, controller: Controller, num_steps: Optional[int] = None, *,
                           record: bool = False):
     """A jitted ``(keys [B] PRNG keys, policy_key) -> EpisodeOutcome`` for B environments.
@@ -253,16 +265,7 @@ def make_fused_evaluation(env: RigEnv, controller: Controller, num_steps: Option
     horizon = num_steps or env.episode_length
     k = controller.actions_per_call
     calls = _num_calls(horizon, k)
-    step_all = jax.vmap(env.step)
-
-    def control_step(states, inputs):
-        action, t = inputs
-        nxt = jax.lax.cond(t < horizon, lambda s: step_all(s, action), lambda s: s, states)
-        out = (jax.vmap(env.success)(nxt), jax.vmap(env.progress)(nxt))
-        if record:
-            rig = jax.vmap(env.observe)(states)
-            out = out + (rig.image, rig.tactile)
-        return nxt, out
+    control_step = make_control_step(env, horizon, record=record)
 
     def call(carry, i):
         states, policy_carry, key = carry

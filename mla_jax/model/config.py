@@ -6,7 +6,7 @@ Three presets mirror the backbone's (``mla_jax.model.presets``):
   24 text tokens. For unit tests.
 * ``small`` - LLaMA small; 64 px image, 8 px patches -> 64 tokens; 512 points -> 64 tokens; 80 text.
 * ``rig``   - LLaMA rig (d 128, 4 blocks); 64 px image, 16 px patches -> 16 tokens; 256 points -> 32
-  tokens; 56 text slots (the bare prompt). Rig policies on a 2-core CPU.
+  tokens; 16 text slots (the bare prompt, one token per word). Rig policies on a 2-core CPU.
 * ``7b``    - LLaMA-2-7B; 224 px, 14 px patches -> 256 tokens; 1024 points -> 256 tokens; 64 text.
 
 The point tokenizer has three FPS + kNN blocks (the paper, after Lift3D); ``point_stages`` lists
@@ -183,9 +183,10 @@ _PRESETS = {
     # ("In: What action should the robot take to press the stamp onto the paper?\nOut:" is 77 bytes).
     "small": dict(image_size=64, patch_size=8, num_points=512, point_stages=((256, 16), (128, 16), (64, 16)),
                   point_widths=(64, 128, 256), max_text_len=80),
-    # 56 text slots hold the rig's longest instruction with the bare prompt (51 bytes, byte level).
+    # 16 text slots hold the rig's longest instruction (11 words) with the bare prompt and the
+    # 'rig_words' tokenizer (training.data.text_tokenizer); byte level it would need 51.
     "rig": dict(image_size=64, patch_size=16, num_points=256, point_stages=((128, 16), (64, 16), (32, 16)),
-                point_widths=(32, 64, 128), max_text_len=56),
+                point_widths=(32, 64, 128), max_text_len=16),
     # The tokenizer's paper-sized schedule (mla_jax.tokenizers.point_stages(256)).
     "7b": dict(image_size=224, patch_size=14, num_points=1024, point_stages=((512, 32), (256, 32), (256, 16)),
                point_widths=(128, 256, 512), max_text_len=64),

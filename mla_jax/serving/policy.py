@@ -34,15 +34,13 @@ import time
 from typing import Any, Mapping, Optional, Sequence
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
-from mla_jax.data.normalization import unnormalize
 from mla_jax.errors import UserError
-from mla_jax.evaluation.rollout import resolve_execute_steps, rig_to_model_observation
-from mla_jax.model.policy import MLAPolicy, sample_actions
+from mla_jax.evaluation.rollout import policy_actions
+from mla_jax.model.policy import MLAPolicy
 from mla_jax.sim.env import RigObservation
-from mla_jax.types import ACTION_DIM_PER_ARM, STATE_DIM_PER_ARM, TACTILE_DIM_PER_ARM
+from mla_jax.types import STATE_DIM_PER_ARM, TACTILE_DIM_PER_ARM
 
 IGNORED_KEYS = ("observation/wrist_image",)
 OPTIONAL_KEYS = ("observation/num_valid_points",)
@@ -84,31 +82,17 @@ class ServedPolicy:
 
     def __init__(self, checkpoint, *, dataset: str = "", max_batch: int = 8, num_steps: Optional[int] = None,
                  seed: int = 0, ema: bool = True):
-        from mla_jax.training.checkpoints import CheckpointError, load_policy_checkpoint
+        from mla_jax.evaluation.bundle import load_policy_bundle
 
         self.checkpoint = pathlib.Path(checkpoint)
-        ckpt = load_policy_checkpoint(checkpoint, ema=ema)
-        if ckpt.tokenizer is None:
-            raise CheckpointError(f"checkpoint {checkpoint} carries no text tokenizer")
-        stats = ckpt.statistics or {}
-        if dataset:
-            if dataset not in stats:
-                raise CheckpointError(f"checkpoint {checkpoint} has statistics for {sorted(stats)}, not {dataset!r}")
-            chosen = stats[dataset]
-        elif len(stats) > 1:
-            raise CheckpointError(f"checkpoint {checkpoint} has statistics for {sorted(stats)}: choose one "
-                                  "with --dataset")
-        else:
-            chosen = next(iter(stats.values()), None)
-        self.dataset = dataset or next(iter(stats), "")
-        self.config = ckpt.config
-        self.params = ckpt.params
-        self.tokenizer = ckpt.tokenizer
-        self.inputs = tuple(ckpt.inputs) if ckpt.inputs is not None else tuple(self.config.modalities)
-        self.privileged_state = ckpt.privileged_state
-        self.action_bounds = None if chosen is None else chosen.action
-        self.state_bounds = None if chosen is None else chosen.state
-        self.execute_steps = resolve_execute_steps(ckpt.execute_steps, self.config.action_horizon)
+        self.bundle = bundle = load_policy_bundle(checkpoint, dataset=dataset, ema=ema)
+        self.dataset = bundle.dataset
+        self.config = bundle.config
+        self.params = bundle.params
+        self.tokenizer = bundle.tokenizer
+        self.inputs = bundle.used_inputs
+        self.privileged_state = bundle.privileged_state
+        self.execute_steps = bundle.execute_steps
         self.num_steps = int(num_steps or self.config.num_ddim_steps)
         self.max_batch = int(max_batch)
         if self.max_batch < 1:
@@ -202,10 +186,7 @@ class ServedPolicy:
     # -- inference -----------------------------------------------------------------------------
 
     def _infer_batch(self, params, rig: RigObservation, tokens, mask, key):
-        cfg = self.config
-        obs = rig_to_model_observation(rig, tokens, mask, cfg, self.state_bounds, self.inputs, self.privileged_state)
-        actions = sample_actions(self._model, params, obs, key, num_steps=self.num_steps)
-        return actions if self.action_bounds is None else unnormalize(actions, self.action_bounds)
+        return policy_actions(self._model, self.bundle, params, rig, tokens, mask, key, self.num_steps)
 
     def _stack(self, requests: Sequence[dict], size: int) -> tuple[RigObservation, np.ndarray, np.ndarray]:
         padded = list(requests) + [requests[-1]] * (size - len(requests))

@@ -46,6 +46,7 @@ def evaluate_remote(client, task_name: str, episodes: int, batch: int, *, seed: 
                     execute_steps=None, max_steps=None):
     """-> (TaskResult, seconds). ``client``: a connected :class:`mla_jax.serving.client.PolicyClient`."""
     from mla_jax.evaluation import report as report_lib
+    from mla_jax.evaluation import rollout
     from mla_jax.sim.env import make_env
     from mla_jax.sim.tasks import get_task
 
@@ -61,21 +62,18 @@ def evaluate_remote(client, task_name: str, episodes: int, batch: int, *, seed: 
 
     reset = jax.jit(jax.vmap(env.reset))
     observe = jax.jit(jax.vmap(lambda s: env.observe(s, render=renders)))
+    control_step = rollout.make_control_step(env, horizon)
 
     @jax.jit
-    def execute(states, chunk, t0):  # chunk: f32[B, k, D]; steps past the horizon do nothing
-        def one(s, inputs):
-            action, t = inputs
-            s = jax.lax.cond(t < horizon, lambda x: jax.vmap(env.step)(x, action), lambda x: x, s)
-            return s, jax.vmap(env.success)(s)
-        states, success = jax.lax.scan(one, states, (jnp.swapaxes(chunk, 0, 1), t0 + jnp.arange(k)))
-        return states, success, jax.vmap(env.progress)(states)
+    def execute(states, chunk, t0):  # chunk: f32[B, k, D] -> states, success bool[k, B], progress f32[B]
+        states, (success, progress) = jax.lax.scan(control_step, states, (jnp.swapaxes(chunk, 0, 1),
+                                                                           t0 + jnp.arange(k)))
+        return states, success, progress[-1]
 
-    root = jax.random.fold_in(jax.random.PRNGKey(seed), sum(map(ord, task_name)))  # evaluate.py's keys
     success, progress, length = [], [], []
     start = time.perf_counter()
     for i in range(-(-episodes // batch)):
-        keys = jax.random.split(jax.random.fold_in(root, i), batch)
+        keys, _ = rollout.evaluation_keys(seed, task_name, i, batch)
         states = reset(keys)
         first = np.full(batch, horizon, np.int64)
         for t0 in range(0, horizon, k):

@@ -150,7 +150,7 @@ class PolicyServer:
                 except RequestError as error:
                     raise RequestError(f"{BATCH_KEY}[{i}]: {error}") from None
             if len({shape_key(r) for r in requests}) != 1:
-                raise RequestError(f"the observations of one batched request must share their image and "
+                raise RequestError("the observations of one batched request must share their image and "
                                    "point-cloud shapes")
             return requests, True
         return [self.policy.validate(payload)], False

@@ -19,7 +19,7 @@ the contact forces.
 """
 from __future__ import annotations
 
-from typing import Callable, Optional, Sequence
+from typing import Callable, Optional
 
 import flax.struct
 import jax

@@ -53,7 +53,6 @@ stiffest MuJoCo keeps stable) and friction 1. At least one ``<material>`` is alw
 from __future__ import annotations
 
 import dataclasses
-import math
 from typing import Optional, Sequence, Union
 
 import mujoco
@@ -364,7 +363,7 @@ def build_scene(
     arms_xml = "".join(_arm_xml(p, b) for p, b in zip(prefixes, bases))
     if wrist_camera:
         # Mounted on the hand, looking along the approach direction (+z of the hand).
-        wrist = f'<camera name="arm0_wrist" pos="0.06 0 0.02" xyaxes="0 1 0 1 0 0" fovy="70"/>'
+        wrist = '<camera name="arm0_wrist" pos="0.06 0 0.02" xyaxes="0 1 0 1 0 0" fovy="70"/>'
         arms_xml = arms_xml.replace(
             '<site name="arm0_tcp"', wrist + '\n                      <site name="arm0_tcp"', 1
         )

@@ -10,7 +10,7 @@ any step. ``episode_length`` counts control steps.
 """
 from __future__ import annotations
 
-from typing import Any, Dict, Protocol, Sequence, Union, runtime_checkable
+from typing import Dict, Protocol, Sequence, Union, runtime_checkable
 
 import flax.struct
 import jax

@@ -96,6 +96,31 @@ class TextTokenizer:
             raise ValueError(f"{path}: {err}") from err
 
     @classmethod
+    def word_level(cls, sentences: Iterable[str], *, prompt_template: str = BARE_PROMPT) -> "TextTokenizer":
+        """A SentencePiece word model trained on ``sentences`` (e.g. a rig's instructions).
+
+        Every word of the prompted, normalized sentences gets one id; any other text falls back
+        to UTF-8 byte pieces, so nothing is unknown. Ids: pad 0, bos 1, eos 2, unk 3, the 256
+        bytes, then the words. The model depends only on the set of sentences (same set, same
+        bytes), and is stored in checkpoints like any SentencePiece model.
+        """
+        import io
+
+        import sentencepiece as spm
+
+        prompts = sorted({prompt_template.replace("{instruction}", normalize_instruction(s)) for s in sentences})
+        if not prompts:
+            raise ValueError("word_level needs at least one sentence")
+        words = {w for p in prompts for w in p.split()}
+        proto = io.BytesIO()
+        spm.SentencePieceTrainer.train(
+            sentence_iterator=iter(prompts), model_writer=proto, model_type="word",
+            vocab_size=4 + 256 + len(words), hard_vocab_limit=False, byte_fallback=True,
+            pad_id=0, bos_id=1, eos_id=2, unk_id=3, character_coverage=1.0,
+            normalization_rule_name="identity", num_threads=1, minloglevel=2)
+        return cls(model_proto=proto.getvalue(), prompt_template=prompt_template)
+
+    @classmethod
     def byte_level(cls, *, prompt_template: str = PROMPT_TEMPLATE) -> "TextTokenizer":
         """UTF-8 bytes as ids 3..258 after pad = 0, bos = 1, eos = 2 (vocab 259); needs no file."""
         return cls(model_proto=None, prompt_template=prompt_template)
@@ -143,7 +168,8 @@ class TextTokenizer:
         kept = [int(i) for i in ids if int(i) not in specials and 0 <= int(i) < self._pieces]
         if self._sp is None:
             return bytes(i - _BYTE_OFFSET for i in kept if i >= _BYTE_OFFSET).decode("utf-8", errors="replace")
-        return self._sp.decode(kept)
+        # byte-fallback pieces spell SentencePiece's word-boundary mark out as bytes
+        return self._sp.decode(kept).replace("\u2581", " ").strip()
 
     def batch_encode(
         self, instructions: Sequence[str], max_len: int, *, truncate: bool = False

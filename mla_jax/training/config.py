@@ -122,7 +122,9 @@ def default_config(stage: str) -> ml_collections.ConfigDict:
     # '': the preset's ('bare' for the rig preset, else 'openvla'); 'openvla': "In: What action should
     # the robot take to ...?\nOut:"; 'bare': the instruction alone
     c.data.prompt = ""
-    c.data.tokenizer = ""  # SentencePiece .model file; empty: byte-level (fits the tiny/small vocab)
+    # 'bytes' | 'rig_words' (one id per word of the rig's instructions) | a SentencePiece .model file;
+    # '': the preset's ('rig_words' for the rig preset, else 'bytes', which fits the tiny/small vocabulary)
+    c.data.tokenizer = ""
 
     # How the trained policy runs in closed loop (read back from the checkpoint by evaluate.py):
     # each call predicts model.action_horizon actions and executes the first execute_steps of them.

@@ -12,6 +12,7 @@ from typing import Iterator, Optional
 
 import numpy as np
 
+from mla_jax.errors import ConfigError
 from mla_jax.model.config import MLAConfig
 from mla_jax.types import TACTILE_DIM_PER_ARM, Batch, FutureTargets, Observation
 
@@ -109,22 +110,50 @@ def default_demos(config, *, progress: bool = True) -> list[str]:
     return dirs
 
 
+TOKENIZER_NAMES = ("bytes", "rig_words")
+
+
+def rig_instructions() -> list[str]:
+    """The rig tasks' instructions (what the ``rig_words`` tokenizer is trained on)."""
+    from mla_jax.sim.tasks import TASK_NAMES, get_task
+
+    return [get_task(t).instruction for t in TASK_NAMES]
+
+
 def text_tokenizer(config, model: MLAConfig):
-    """SentencePiece from ``config.data.tokenizer`` (a .model file), else the byte-level one, with
-    the prompt ``config.data.prompt`` ('openvla' | 'bare')."""
+    """The instruction tokenizer ``config.data.tokenizer`` names, with the prompt ``config.data.prompt``
+    ('openvla' | 'bare').
+
+    ``config.data.tokenizer``: 'bytes' (byte level, fits any vocabulary of 259+), 'rig_words' (one
+    id per word of the rig's instructions, bytes for other text: ``TextTokenizer.word_level``), a
+    SentencePiece ``.model`` file, or '' for the preset's default ('rig_words' for the rig
+    preset, whose 16 text slots hold the longest rig instruction's 11 words; else 'bytes').
+    """
     from mla_jax.tokenizers.text import PROMPTS, TextTokenizer
 
+    rig = config.model.preset == "rig"
     # the rig preset's text slots hold the bare instruction, not OpenVLA's 49-byte wrapper
-    prompt = config.data.get("prompt", "") or ("bare" if config.model.preset == "rig" else "openvla")
+    prompt = config.data.get("prompt", "") or ("bare" if rig else "openvla")
     if prompt not in PROMPTS:
-        raise ValueError(f"config.data.prompt={prompt!r}; choose one of {sorted(PROMPTS)}")
-    path = config.data.tokenizer
+        raise ConfigError(f"config.data.prompt={prompt!r}; choose one of {sorted(PROMPTS)}")
+    name = config.data.tokenizer or ("rig_words" if rig else "bytes")
     template = PROMPTS[prompt]
-    tok = (TextTokenizer.from_sentencepiece(path, prompt_template=template) if path
-           else TextTokenizer.byte_level(prompt_template=template))
+    if name == "bytes":
+        tok = TextTokenizer.byte_level(prompt_template=template)
+    elif name == "rig_words":
+        tok = TextTokenizer.word_level(rig_instructions(), prompt_template=template)
+    elif name.endswith(".model") or pathlib.Path(name).expanduser().exists():
+        tok = TextTokenizer.from_sentencepiece(pathlib.Path(name).expanduser(), prompt_template=template)
+    else:
+        raise ConfigError(f"config.data.tokenizer={name!r}: not a SentencePiece .model file; or choose one "
+                          f"of {TOKENIZER_NAMES}")
     if tok.vocab_size > model.llama.vocab_size:
-        raise ValueError(f"config.data.tokenizer: its vocabulary ({tok.vocab_size}) exceeds the model's "
-                         f"llama.vocab_size ({model.llama.vocab_size}) for preset {config.model.preset!r}")
+        raise ConfigError(f"config.data.tokenizer: its vocabulary ({tok.vocab_size}) exceeds the model's "
+                          f"llama.vocab_size ({model.llama.vocab_size}) for preset {config.model.preset!r}")
+    longest = max(len(tok.encode(tok.prompt(i))) for i in rig_instructions()) if rig else 0
+    if longest > model.max_text_len:
+        log.warning("config.data.tokenizer=%r: the longest rig instruction is %d tokens, over the preset's "
+                    "%d text slots (it will be cut)", name, longest, model.max_text_len)
     return tok
 
 

@@ -20,7 +20,7 @@ from mla_jax.training.data import make_source, synthetic_batch
 from mla_jax.training.logging_utils import MetricsWriter
 from mla_jax.training.objective import build_modules
 from mla_jax.training.optimizer import learning_rate_schedule, make_optimizer
-from mla_jax.training.state import (TrainState, create_state, init_boxed_params, init_params,
+from mla_jax.training.state import (create_state, init_boxed_params, init_params,
                                     log_merge_report, merge_params)
 from mla_jax.training.step import jit_train_step
 

@@ -21,7 +21,7 @@ its ``last_hidden`` is copy 0's full sequence, so both forms feed the heads and 
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Optional
+from typing import Optional
 
 import flax.linen as nn
 import jax

@@ -11,7 +11,6 @@ import logging
 import os
 from typing import Any
 
-import flax.linen as nn
 import jax
 import numpy as np
 import optax

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from mla_jax.sim.scene import CameraSpec, GeomSpec, ObjectSpec
 from mla_jax.sim.task_api import TaskInit

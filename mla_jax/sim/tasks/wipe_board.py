@@ -61,7 +61,6 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from mla_jax.sim.scene import CameraSpec
 from mla_jax.sim.task_api import TaskInit
