@@ -222,6 +222,26 @@ def test_concurrent_clients_get_their_own_answers(batching):
         shutdown()
 
 
+def test_a_lone_client_is_not_kept_waiting_for_a_batch():
+    import time
+
+    from mla_jax.serving.client import PolicyClient
+
+    policy = EchoPolicy()
+    srv, shutdown = _serving(policy, max_wait_ms=3000.0)  # a batch would wait up to 3 s for others
+    try:
+        with PolicyClient(f"ws://127.0.0.1:{srv.port}") as client:
+            start = time.monotonic()
+            for j in range(3):
+                out = client.infer({"observation/state": np.full(7, j, np.float32)})["actions"]
+                np.testing.assert_array_equal(out, np.full((2, 7), j, np.float32))
+            # the only connection has submitted: its batch is complete at once
+            assert time.monotonic() - start < 2.0
+        assert policy.batch_sizes == [1, 1, 1]
+    finally:
+        shutdown()
+
+
 _OPENPI_SCRIPT = """
 import json, sys
 import numpy as np

@@ -45,8 +45,10 @@ class Batcher:
 
     ``submit(requests)`` returns the actions of those requests (f32[len, H, D]). The first waiting
     submission opens a batch; others with the same shapes join it until it holds ``max_batch``
-    observations or ``max_wait_ms`` have passed. ``max_wait_ms = 0`` (or ``batching=False``)
-    runs each submission alone, in arrival order.
+    observations, or one submission from every open connection (``clients``, kept by the
+    server: a connection waits for its answer before it sends again, so no one else can come),
+    or ``max_wait_ms`` have passed. ``max_wait_ms = 0`` (or ``batching=False``) runs each
+    submission alone, in arrival order. A lone client is therefore never kept waiting.
     """
 
     def __init__(self, policy: ServedPolicy, *, max_wait_ms: float = 5.0, batching: bool = True):
@@ -57,6 +59,7 @@ class Batcher:
         self._worker = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="policy")
         self._task: Optional[asyncio.Task] = None
         self.calls = 0  # policy calls made (for tests and benchmarks)
+        self.clients = 0  # open connections (PolicyServer counts them); 0: unknown, wait the full time
 
     def start(self) -> None:
         self._queue = asyncio.Queue()
@@ -83,7 +86,7 @@ class Batcher:
             first = held.pop(0) if held else await self._queue.get()
             group, size = [first], len(first.requests)
             deadline = loop.time() + self.max_wait
-            while size < self.max_batch and self.max_wait > 0:
+            while size < self.max_batch and self.max_wait > 0 and not 0 < self.clients <= len(group) + len(held):
                 timeout = deadline - loop.time()
                 if timeout <= 0:
                     break
@@ -161,6 +164,7 @@ class PolicyServer:
         peer = getattr(websocket, "remote_address", None)
         log.info("connection from %s", peer)
         prev_total_ms = None
+        self.batcher.clients += 1
         try:
             await websocket.send(self._metadata)
             async for message in websocket:
@@ -189,6 +193,8 @@ class PolicyServer:
                 prev_total_ms = (time.monotonic() - start) * 1000.0
         except ConnectionClosed:
             log.info("connection from %s closed", peer)
+        finally:
+            self.batcher.clients -= 1
 
     async def serve(self, ready: Optional[asyncio.Event] = None, stop: Optional[asyncio.Event] = None) -> None:
         """Serves until ``stop`` is set (forever when None); sets ``ready`` once listening."""
