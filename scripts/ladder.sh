@@ -45,7 +45,9 @@ arms=$(python -c "from mla_jax.sim.tasks import get_task; print(get_task('$TASK'
 case "$RUNG" in
   privileged)
     # The object poses (xyz + quaternion per task object) ride in the state token; the sequence
-    # holds only BOS, text, state and the action tokens.
+    # holds only BOS, text, state and the action tokens. The instruction is one token per word
+    # (the rig's word tokenizer) in 12 slots, where the tiny preset's 24 byte slots held only the
+    # start of OpenVLA's prompt wrapper.
     objects=$(python -c "import json,sys; print(json.load(open(sys.argv[1])).get('num_objects', 0))" \
               "$data/metadata.json" 2>/dev/null || echo 0)
     if [ "$objects" = "0" ]; then
@@ -54,7 +56,8 @@ case "$RUNG" in
     rung=(--config.model.preset="${PRESET:-tiny}" --config.model.num_arms="$arms"
           --config.model.state_dim=$((7 * arms + 7 * objects))
           --config.model.modalities="('state',)" --config.inputs="('state',)"
-          --config.data.privileged_state=True --config.loss.contrastive_weight=0) ;;
+          --config.data.privileged_state=True --config.loss.contrastive_weight=0
+          --config.data.tokenizer=rig_words --config.data.prompt=bare --config.model.max_text_len=12) ;;
   full)
     # The token-level contrastive loss at the paper's weight 1 dominated the first 1.5k steps'
     # gradients (global norm 3.5-5 against the diffusion loss's 0.2-0.5, under a clip at 1), so

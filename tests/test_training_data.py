@@ -63,6 +63,10 @@ def test_rig_preset_tokenizer_is_word_level_and_fits_its_text_slots(tmp_path):
     assert lengths == [len(i.split()) for i in rig_instructions()] and max(lengths) <= model.max_text_len == 16
     c.data.tokenizer = "bytes"
     assert text_tokenizer(c, model).kind == "byte_level"
+    # the slots can be set apart from the preset (the privileged ladder rung: 12 on the tiny preset)
+    c.model.preset, c.model.max_text_len, c.data.tokenizer = "tiny", 12, "rig_words"
+    short = model_config(c)
+    assert short.max_text_len == 12 and short.prefix_len == model_config(tiny_config("sft", tmp_path)).prefix_len - 12
     c.data.tokenizer = "no_such_tokenizer"
     with pytest.raises(ConfigError, match="config.data.tokenizer='no_such_tokenizer'"):
         text_tokenizer(c, model)

@@ -51,6 +51,7 @@ def default_config(stage: str) -> ml_collections.ConfigDict:
     c.model.num_arms = 1
     c.model.action_horizon = 1
     c.model.state_dim = 0  # 0: 7 per arm; privileged policies add 7 per task object
+    c.model.max_text_len = 0  # instruction slots in the sequence; 0: the preset's
     # token groups in the sequence; () keeps all four. Unlike `inputs` (which masks a fed-nothing
     # modality but keeps its slots) this removes the slots and their tokenizer.
     c.model.modalities = ()
@@ -151,6 +152,8 @@ def model_config(config: ml_collections.ConfigDict) -> MLAConfig:
     if m.feature_block:
         llama["feature_block"] = int(m.feature_block)
     extra = {"state_dim": int(m.state_dim)} if m.get("state_dim") else {}
+    if m.get("max_text_len"):
+        extra["max_text_len"] = int(m.max_text_len)
     if m.get("modalities"):
         extra["modalities"] = tuple(m.modalities)
     extra["prediction_type"] = str(m.get("prediction_type", "epsilon"))

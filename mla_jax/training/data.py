@@ -127,7 +127,9 @@ def text_tokenizer(config, model: MLAConfig):
     ``config.data.tokenizer``: 'bytes' (byte level, fits any vocabulary of 259+), 'rig_words' (one
     id per word of the rig's instructions, bytes for other text: ``TextTokenizer.word_level``), a
     SentencePiece ``.model`` file, or '' for the preset's default ('rig_words' for the rig
-    preset, whose 16 text slots hold the longest rig instruction's 11 words; else 'bytes').
+    preset, whose 16 text slots hold the longest rig instruction's 11 words; else 'bytes'). With
+    'rig_words', text slots (``config.model.max_text_len``) too few for a rig instruction are
+    warned about.
     """
     from mla_jax.tokenizers.text import PROMPTS, TextTokenizer
 
@@ -150,7 +152,7 @@ def text_tokenizer(config, model: MLAConfig):
     if tok.vocab_size > model.llama.vocab_size:
         raise ConfigError(f"config.data.tokenizer: its vocabulary ({tok.vocab_size}) exceeds the model's "
                           f"llama.vocab_size ({model.llama.vocab_size}) for preset {config.model.preset!r}")
-    longest = max(len(tok.encode(tok.prompt(i))) for i in rig_instructions()) if rig else 0
+    longest = max(len(tok.encode(tok.prompt(i))) for i in rig_instructions()) if name == "rig_words" else 0
     if longest > model.max_text_len:
         log.warning("config.data.tokenizer=%r: the longest rig instruction is %d tokens, over the preset's "
                     "%d text slots (it will be cut)", name, longest, model.max_text_len)
