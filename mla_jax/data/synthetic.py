@@ -133,10 +133,10 @@ def write_rig_dataset(
     **episode_kwargs,
 ) -> pathlib.Path:
     """Writes ``<data_dir>/mla_rig_<task>/1.0.0`` with the rig's writer; returns that directory."""
-    from mla_jax.sim.rlds_writer import write_rlds_dataset
+    from mla_jax.sim.rlds_writer import dataset_name, write_rlds_dataset
 
     if episodes is None:
         episodes = [episode(num_arms=num_arms, image_size=image_size, num_points=num_points, seed=i,
                             instruction=f"{task} episode {i}", **episode_kwargs) for i in range(num_episodes)]
-    return write_rlds_dataset(episodes, data_dir, f"mla_rig_{task}", image_hw=(image_size, image_size),
+    return write_rlds_dataset(episodes, data_dir, dataset_name(task), image_hw=(image_size, image_size),
                               num_arms=num_arms, num_points=num_points)

@@ -11,6 +11,7 @@ from typing import Mapping, Optional
 
 from mla_jax.data.normalization import Bounds, DatasetStatistics
 from mla_jax.model.config import MLAConfig
+from mla_jax.sim.rlds_writer import dataset_name
 
 
 @dataclasses.dataclass(frozen=True)
@@ -60,8 +61,8 @@ def choose_statistics(stats: Optional[Mapping[str, DatasetStatistics]], checkpoi
         if dataset not in stats:
             raise CheckpointError(f"checkpoint {checkpoint} has statistics for {sorted(stats)}, not {dataset!r}")
         return dataset, stats[dataset]
-    if task and f"mla_rig_{task}" in stats:
-        return f"mla_rig_{task}", stats[f"mla_rig_{task}"]
+    if task and dataset_name(task) in stats:
+        return dataset_name(task), stats[dataset_name(task)]
     if len(stats) > 1:
         what = f"none for task {task!r}" if task else "choose one by its dataset name"
         raise CheckpointError(f"checkpoint {checkpoint} has statistics for {sorted(stats)}: {what}")

@@ -204,8 +204,10 @@ def dataset_name(data_dir) -> str:
 
 
 def task_name(data_dir) -> str:
+    from mla_jax.sim.rlds_writer import DATASET_PREFIX
+
     name = dataset_name(data_dir)
-    return name[len("mla_rig_"):] if name.startswith("mla_rig_") else name
+    return name[len(DATASET_PREFIX):] if name.startswith(DATASET_PREFIX) else name
 
 
 def default_data_dirs(ckpt: PostCheckpoint) -> list[str]:
