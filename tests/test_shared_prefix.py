@@ -24,6 +24,7 @@ from mla_jax.model.llama import Llama, init_cache, init_params
 from mla_jax.model.presets import preset
 from mla_jax.model.policy import MLAPolicy, init_policy, random_observation
 from mla_jax.training import objective
+from mla_jax.training import state as train_state
 from mla_jax.training.config import default_config, model_config, validate
 from mla_jax.training.data import synthetic_batch
 
@@ -76,7 +77,7 @@ def _losses_and_grads(config, model, batch, shared):
     config.loss.shared_prefix = shared
     validate(config)
     modules = objective.build_modules(config, model)
-    params = objective.init_params(modules, jax.random.key(1), batch)
+    params = train_state.init_params(modules, jax.random.key(1), batch)
     params["policy"] = _live_head(params["policy"])
     fn = jax.jit(jax.value_and_grad(lambda p, b, k: objective.compute_losses(modules, p, b, k), has_aux=True))
     (_, metrics), grads = fn(params, batch, jax.random.key(7))
@@ -233,7 +234,7 @@ def test_sample_prediction_learns_the_clean_chunk():
     assert model.prediction_type == "sample" and model.clip_sample
     batch = _padded_batch(model, future=False)
     modules = objective.build_modules(config, model)
-    params = objective.init_params(modules, jax.random.key(1), batch)
+    params = train_state.init_params(modules, jax.random.key(1), batch)
     _, metrics = jax.jit(lambda p, b, k: objective.compute_losses(modules, p, b, k))(params, batch, jax.random.key(7))
     a, m = np.asarray(batch.actions), np.asarray(batch.action_mask)
     want = float((a ** 2 * m[..., None]).sum() / (m.sum() * a.shape[-1]))

@@ -167,23 +167,3 @@ def compute_losses(modules: TrainModules, params: dict, batch: Batch, rng: jax.A
                  + cfg.loss.future_point_cloud_weight * l_pc + cfg.loss.future_tactile_weight * l_tac)
     metrics["loss"] = total
     return total, metrics
-
-
-def init_params(modules: TrainModules, rng: jax.Array, example: Batch) -> dict:
-    """Fresh parameters of every module (unboxed), from an example batch's shapes."""
-    p_rng, h_rng, d_rng = jax.random.split(rng, 3)
-    obs = example.observation
-    b = obs.batch_size
-    t = jnp.zeros((b,), jnp.int32)
-    variables = modules.policy.init(p_rng, obs, example.actions, t)
-    params = {"policy": nn.meta.unbox(variables)["params"]}
-    d = modules.model.d_model
-    if modules.uses_contrastive:
-        dummy = {"image": jnp.zeros((1, 1, d)), "point_cloud": jnp.zeros((1, 1, d)),
-                 "tactile": jnp.zeros((1, 1, d))}
-        params["heads"] = nn.meta.unbox(modules.heads.init(h_rng, dummy))["params"]
-    if modules.uses_future:
-        hidden = jnp.zeros((1, 2, d))
-        params["decoders"] = nn.meta.unbox(
-            modules.decoders.init(d_rng, hidden, jnp.ones((1, 2), bool)))["params"]
-    return params
