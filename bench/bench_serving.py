@@ -36,13 +36,13 @@ def random_checkpoint(workdir: pathlib.Path, preset: str) -> pathlib.Path:
     c = default_config("sft")
     c.model.preset, c.model.action_horizon, c.workdir, c.mesh.data = preset, 8, str(workdir), 1
     built = setup(c)
-    state = create_state(built["params"], built["tx"], 0, False)
+    state = create_state(built.params, built.tx, 0, False)
     rng = np.random.default_rng(0)
     bounds = Bounds.from_samples(rng.uniform(-0.02, 0.02, (100, 7)).astype(np.float32), rule="minmax", margin=0.0)
     stats = {"mla_rig_press_stamp": DatasetStatistics(action=bounds, state=bounds, num_transitions=100,
                                                       num_episodes=1)}
     saver = checkpoints.Checkpointer(workdir)
-    saver.save(1, state, checkpoints.make_meta(c, built["model"], stats, TextTokenizer.byte_level(), 1), force=True)
+    saver.save(1, state, checkpoints.make_meta(c, built.model, stats, TextTokenizer.byte_level(), 1), force=True)
     saver.close()
     return workdir
 

@@ -74,9 +74,9 @@ def compare_dense(args, c):
     from mla_jax.layers import FlatDense
 
     built = setup(c)
-    model, modules, tx = built["model"], built["modules"], built["tx"]
+    model, modules, tx = built.model, built.modules, built.tx
     batch = jax.tree.map(jnp.asarray, synthetic_batch(model, args.batch, 0, 0, future=args.stage == "post"))
-    state = jax.jit(lambda p_: create_state(p_, tx, 0))(built["params"])
+    state = jax.jit(lambda p_: create_state(p_, tx, 0))(built.params)
     flat_call = FlatDense.__call__
     steps = {}
     try:
@@ -99,9 +99,9 @@ def compare_dense(args, c):
 def compare_prefix(args, c):
     """Step time of the shared-prefix and the tiled objective on one batch, and their ratio."""
     built = setup(c)
-    model, tx = built["model"], built["tx"]
+    model, tx = built.model, built.tx
     batch = jax.tree.map(jnp.asarray, synthetic_batch(model, args.batch, 0, 0, future=args.stage == "post"))
-    state = jax.jit(lambda p_: create_state(p_, tx, 0))(built["params"])
+    state = jax.jit(lambda p_: create_state(p_, tx, 0))(built.params)
     steps, flops, compile_s = {}, {}, {}
     for name, shared in (("shared", True), ("tiled", False)):
         cc = c.copy_and_resolve_references()
@@ -156,9 +156,9 @@ def main():
     if args.compare_dense:
         return compare_dense(args, c)
     built = setup(c)
-    model, modules, tx = built["model"], built["modules"], built["tx"]
+    model, modules, tx = built.model, built.modules, built.tx
     batch = jax.tree.map(jnp.asarray, synthetic_batch(model, args.batch, 0, 0, future=args.stage == "post"))
-    state = jax.jit(lambda p_: create_state(p_, tx, 0))(built["params"])
+    state = jax.jit(lambda p_: create_state(p_, tx, 0))(built.params)
     step = jax.jit(functools.partial(train_step, modules, tx))
     loss_fn = jax.jit(lambda p_, b, r: objective.compute_losses(modules, p_, b, r)[0])
     grad_fn = jax.jit(jax.grad(lambda p_, b, r: objective.compute_losses(modules, p_, b, r)[0]))

@@ -52,14 +52,14 @@ def main():
     c.mesh.data, c.mesh.fsdp, c.mesh.tensor = 1, args.devices, 1
     t0 = time.perf_counter()
     built = setup(c, abstract_only=True)
-    model, mesh = built["model"], built["mesh"]
-    n_params = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(built["abstract_state"].params))
-    state = with_sharding(built["abstract_state"], built["state_shardings"])
+    model, mesh = built.model, built.mesh
+    n_params = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(built.abstract_state.params))
+    state = with_sharding(built.abstract_state, built.state_shardings)
     batch_sh = shard_lib.batch_sharding(mesh)
     example = jax.eval_shape(lambda: jax.tree.map(
         jnp.asarray, synthetic_batch(model, args.batch, 0, 0, future=args.stage == "post")))
     batch = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=batch_sh), example)
-    step = jit_train_step(built["modules"], built["tx"], built["state_shardings"], batch_sh)
+    step = jit_train_step(built.modules, built.tx, built.state_shardings, batch_sh)
     with mesh:
         lowered = step.lower(state, batch)
     t1 = time.perf_counter()

@@ -46,7 +46,7 @@ def checkpoint(tmp_path_factory):
     workdir = tmp_path_factory.mktemp("served")
     config = tiny_config("sft", workdir, **{"model.action_horizon": 4, "mesh.data": 1})
     built = setup(config)
-    state = create_state(built["params"], built["tx"], 0, False)
+    state = create_state(built.params, built.tx, 0, False)
     rng = np.random.default_rng(0)
     actions = rng.uniform(-0.02, 0.02, (100, 7)).astype(np.float32)
     actions[:, 6] = rng.integers(0, 2, 100)
@@ -55,7 +55,7 @@ def checkpoint(tmp_path_factory):
         state=Bounds.from_samples(rng.normal(size=(100, 7)).astype(np.float32), rule="minmax"),
         num_transitions=100, num_episodes=2)}
     saver = checkpoints.Checkpointer(workdir)
-    saver.save(1, state, checkpoints.make_meta(config, built["model"], stats, TextTokenizer.byte_level(), 1),
+    saver.save(1, state, checkpoints.make_meta(config, built.model, stats, TextTokenizer.byte_level(), 1),
                force=True)
     saver.close()
     return workdir

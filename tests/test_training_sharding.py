@@ -17,12 +17,12 @@ REPO = pathlib.Path(__file__).resolve().parents[1]
 
 def one_step(config):
     built = setup(config)
-    mesh = built["mesh"]
-    state = jax.jit(lambda p: create_state(p, built["tx"], int(config.seed)),
-                    out_shardings=built["state_shardings"])(built["params"])
-    step = jit_train_step(built["modules"], built["tx"], built["state_shardings"],
+    mesh = built.mesh
+    state = jax.jit(lambda p: create_state(p, built.tx, int(config.seed)),
+                    out_shardings=built.state_shardings)(built.params)
+    step = jit_train_step(built.modules, built.tx, built.state_shardings,
                           shard_lib.batch_sharding(mesh))
-    batch = next(make_source(config, built["model"], process_index=jax.process_index(),
+    batch = next(make_source(config, built.model, process_index=jax.process_index(),
                              process_count=jax.process_count()))
     with mesh:
         state, metrics = step(state, shard_lib.global_batch(batch, mesh))

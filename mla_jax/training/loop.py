@@ -1,24 +1,27 @@
 """The training loop: build, (re)start, step, log, checkpoint, stop cleanly."""
 from __future__ import annotations
 
+import dataclasses
 import functools
 import logging
 import math
 import signal
 import time
-from typing import Optional
+from typing import Any, Optional
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import ml_collections
+import optax
 
 from mla_jax.training import checkpoints as ckpt_lib
 from mla_jax.training import sharding as shard_lib
 from mla_jax.training.config import model_config, validate
 from mla_jax.training.data import make_source, synthetic_batch
 from mla_jax.training.logging_utils import MetricsWriter
-from mla_jax.training.objective import build_modules
+from mla_jax.model.config import MLAConfig
+from mla_jax.training.objective import TrainModules, build_modules
 from mla_jax.training.optimizer import learning_rate_schedule, make_optimizer
 from mla_jax.training.state import (create_state, init_boxed_params, init_params,
                                     log_merge_report, merge_params)
@@ -40,8 +43,23 @@ def uses_ema(config: ml_collections.ConfigDict) -> bool:
     return float(config.optimizer.get("ema_decay", 0.0)) > 0.0
 
 
+@dataclasses.dataclass(frozen=True)
+class TrainSetup:
+    """What ``setup`` builds for a run (no checkpoint I/O)."""
+
+    model: MLAConfig
+    modules: TrainModules
+    mesh: jax.sharding.Mesh
+    tx: optax.GradientTransformation
+    param_shardings: Any  # pytree of NamedSharding, like the parameters
+    state_shardings: Any  # pytree of NamedSharding, like the TrainState
+    abstract_state: Any  # the TrainState as ShapeDtypeStructs
+    params: Any  # fresh sharded parameters; None with abstract_only
+    example: Any  # the one-row synthetic Batch the shapes were traced with
+
+
 def setup(config: ml_collections.ConfigDict, policy: Optional[nn.Module] = None, *,
-          abstract_only: bool = False):
+          abstract_only: bool = False) -> TrainSetup:
     """Modules, optimizer, mesh, shardings and fresh (sharded) parameters. No checkpoint I/O.
 
     With ``abstract_only`` nothing is allocated: ``params`` is None and ``abstract_state``
@@ -69,9 +87,8 @@ def setup(config: ml_collections.ConfigDict, policy: Optional[nn.Module] = None,
         return init_params(modules, key, example)
 
     params = None if abstract_only else _init(rng)
-    return dict(model=model, modules=modules, mesh=mesh, tx=tx, param_shardings=p_shard,
-                state_shardings=s_shard, abstract_state=abstract_state, params=params,
-                example=example)
+    return TrainSetup(model=model, modules=modules, mesh=mesh, tx=tx, param_shardings=p_shard,
+                      state_shardings=s_shard, abstract_state=abstract_state, params=params, example=example)
 
 
 def _init_from(path: str, params, shardings):
@@ -91,19 +108,19 @@ def train(config: ml_collections.ConfigDict, *, policy: Optional[nn.Module] = No
     validate(config)
     shard_lib.maybe_initialize_distributed(config.distributed)
     built = setup(config, policy)
-    model, modules, mesh, tx = built["model"], built["modules"], built["mesh"], built["tx"]
+    model, modules, mesh, tx = built.model, built.modules, built.mesh, built.tx
     checkpointer = ckpt_lib.Checkpointer(config.workdir, keep=int(config.keep_checkpoints))
-    params, init_report = built["params"], None
+    params, init_report = built.params, None
     start = 0
     restored = None
     if config.resume:
-        target = with_sharding(built["abstract_state"], built["state_shardings"])
+        target = with_sharding(built.abstract_state, built.state_shardings)
         restored = checkpointer.restore_newest_good(target)
     if restored is None and config.init_from:
-        params, init_report = _init_from(config.init_from, params, built["param_shardings"])
+        params, init_report = _init_from(config.init_from, params, built.param_shardings)
     if restored is None:
         state = jax.jit(lambda p: create_state(p, tx, int(config.seed), uses_ema(config)),
-                        out_shardings=built["state_shardings"])(params)
+                        out_shardings=built.state_shardings)(params)
     else:
         state, meta, _ = restored
         start = int(meta["batches_consumed"])
@@ -111,7 +128,7 @@ def train(config: ml_collections.ConfigDict, *, policy: Optional[nn.Module] = No
 
     source = make_source(config, model, start=start, batch_size=int(config.batch_size),
                          process_index=jax.process_index(), process_count=jax.process_count())
-    step_fn = jit_train_step(modules, tx, built["state_shardings"], shard_lib.batch_sharding(mesh))
+    step_fn = jit_train_step(modules, tx, built.state_shardings, shard_lib.batch_sharding(mesh))
     lr_fn = learning_rate_schedule(config.optimizer, int(config.steps))
     writer = MetricsWriter(checkpointer.workdir)
 
