@@ -142,3 +142,61 @@ def test_narrow_ranges_are_widened_to_min_range_around_the_data():
         # the noise dim stays near 0 instead of spanning [-1, 1]; the real spread still does
         assert np.abs(n[:, 1]).max() < 0.1 and np.abs(n[:, 2]).max() < 1e-3
         assert n[:, 0].max() - n[:, 0].min() > 1.5
+
+
+def test_reads_openvla_statistics_as_a_third_party_writes_them(tmp_path):
+    # OpenVLA's dataset_statistics.json: q01/q99 normalization, mask on the action, none on proprio
+    openvla = {"bridge_orig": {
+        "action": {"mean": [0.0] * 7, "std": [1.0] * 7, "max": [2.0] * 7, "min": [-2.0] * 7,
+                   "q01": [-1.0, -0.5, -0.25, -1, -1, -1, 0], "q99": [1.0, 0.5, 0.75, 1, 1, 1, 1],
+                   "mask": [True] * 6 + [False]},
+        "proprio": {"mean": [0.0] * 7, "std": [1.0] * 7, "max": [1.0] * 7, "min": [-1.0] * 7,
+                    "q01": [-0.5] * 7, "q99": [0.5] * 7},
+        "num_transitions": 120, "num_trajectories": 3}}
+    path = tmp_path / "dataset_statistics.json"
+    path.write_text(json.dumps(openvla))
+    stats = load_stats(path)["bridge_orig"]
+    assert stats.num_transitions == 120 and stats.num_episodes == 3
+    # q01 -> -1, q99 -> +1, the gripper passes through (worked by hand)
+    a = normalize(np.array([[0.0, 0.5, 0.25, 0, 0, 0, 0.7]], np.float32), stats.action)
+    np.testing.assert_allclose(a, [[0.0, 1.0, 0.0, 0, 0, 0, 0.7]], atol=1e-6)
+    np.testing.assert_array_equal(stats.state.mask, gripper_mask(7))
+    # what we write is OpenVLA's layout again (plus our low/high), and reads back the same
+    save_stats(tmp_path / "again.json", {"bridge_orig": stats})
+    again = json.loads((tmp_path / "again.json").read_text())["bridge_orig"]
+    assert {"action", "proprio", "num_transitions", "num_trajectories"} <= set(again)
+    assert {"mean", "std", "max", "min", "q01", "q99", "mask"} <= set(again["action"])
+
+
+def test_openpi_norm_stats_round_trip_keeps_the_policy_range(tmp_path):
+    x = np.random.default_rng(3).normal(size=(200, 7))
+    stats = DatasetStatistics(action=Bounds.from_samples(x, rule="minmax", margin=0.0),
+                              state=Bounds.from_samples(x), num_transitions=200, num_episodes=4)
+    written = stats.to_openpi()
+    assert set(written["norm_stats"]) == {"actions", "state"}
+    assert set(written["norm_stats"]["actions"]) == {"mean", "std", "q01", "q99"}
+    folder = tmp_path / "assets" / "mla_rig_push"
+    folder.mkdir(parents=True)
+    (folder / "norm_stats.json").write_text(json.dumps(written))
+    back = load_stats(folder / "norm_stats.json")["mla_rig_push"]
+    # openpi maps [-1, 1] over q01/q99: those carry our min/max range, so both unnormalize alike
+    y = np.linspace(-1, 1, 14, dtype=np.float32).reshape(2, 7)
+    np.testing.assert_allclose(unnormalize(y, back.action), unnormalize(y, stats.action), rtol=1e-6)
+    (folder / "junk.json").write_text("{not json")
+    with pytest.raises(ValueError, match="junk.json: not JSON"):
+        load_stats(folder / "junk.json")
+
+
+def test_a_workdir_exports_openvla_and_openpi_statistics(tmp_path):
+    from mla_jax.training.checkpoints import Checkpointer
+
+    stats = DatasetStatistics(action=Bounds.from_samples(np.eye(7), rule="minmax", margin=0.0),
+                              state=Bounds.from_samples(np.eye(7) * 2), num_transitions=7, num_episodes=1)
+    ckpt = Checkpointer(tmp_path / "run")
+    ckpt.write_readable({"train_config": {}, "model_config": {}, "dataset_statistics": {"mla_rig_push": stats.to_json()}})
+    ckpt.close()
+    openvla = json.loads((tmp_path / "run" / "dataset_statistics.json").read_text())
+    assert openvla["mla_rig_push"]["num_trajectories"] == 1 and len(openvla["mla_rig_push"]["proprio"]["q01"]) == 7
+    openpi = load_stats(tmp_path / "run" / "assets" / "mla_rig_push" / "norm_stats.json")
+    np.testing.assert_allclose(openpi["mla_rig_push"].action.lo, stats.action.lo)
+    np.testing.assert_allclose(openpi["mla_rig_push"].state.hi, stats.state.hi)

@@ -1,4 +1,6 @@
 """Training on an RLDS dataset through the real data pipeline; the checkpoint carries its stats."""
+import json
+
 import numpy as np
 import pytest
 
@@ -30,6 +32,15 @@ def test_train_on_rlds_saves_stats_and_tokenizer(tmp_path, rig_dataset):
     assert tok.kind == "byte_level"
     assert tok.encode("push") == [b + 3 for b in b"push"]  # byte-level ids are bytes + 3
     assert (tmp_path / "run" / "dataset_statistics.json").exists()
+    # the normalization is exported in openpi's layout too, and a run can take it from there
+    norm_stats = tmp_path / "run" / "assets" / "mla_rig_push" / "norm_stats.json"
+    assert set(json.loads(norm_stats.read_text())["norm_stats"]) == {"actions", "state"}
+    c2 = tiny_config("sft", tmp_path / "run2", steps=1, **{"data.synthetic": False, "data.dataset_dirs": rig_dataset,
+                                                          "data.shuffle_buffer": 8, "batch_size": 2, "mesh.data": 1,
+                                                          "data.statistics_file": str(norm_stats)})
+    source = make_source(c2, model_config(c2))
+    np.testing.assert_allclose(source.stats["mla_rig_push"].action.lo, stats["mla_rig_push"].action.lo, rtol=1e-6)
+    assert source.stats["mla_rig_push"].num_transitions == 0  # taken from the file, not computed
 
 
 @pytest.mark.slow

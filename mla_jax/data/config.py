@@ -173,6 +173,9 @@ class DataConfig:
     shuffle_buffer: samples held by the shuffle buffer (0 disables sample shuffling).
     episode_shuffle_buffer: episodes held by the episode shuffle buffer.
     stats_cache_dir: where normalization statistics are cached; None uses ~/.cache/mla_jax/data_stats.
+    statistics_file: take the normalization statistics from this file instead of computing them:
+      a checkpoint's or OpenVLA's ``dataset_statistics.json`` (per dataset name) or openpi's
+      ``norm_stats.json`` (one dataset; used for the only dataset configured).
     privileged_state: append the recorded object poses (the rig's ``observation/object_pose``) to the
       robot state, for privileged policies that bypass perception.
     action_bounds: the action normalization rule, 'quantile' ([q01, q99]) or 'minmax' ([min, max]);
@@ -192,6 +195,7 @@ class DataConfig:
     shuffle_buffer: int = 2048
     episode_shuffle_buffer: int = 64
     stats_cache_dir: Optional[str] = None
+    statistics_file: str = ""
     privileged_state: bool = False
     cache_samples: bool = False
     action_bounds: str = ""

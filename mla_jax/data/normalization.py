@@ -29,7 +29,9 @@ its TFDS version, the transform config and a fingerprint of the dataset's files
 (``dataset_fingerprint``: names, sizes and modification times of the files in the version
 directory plus a hash of ``dataset_info.json``'s contents), so a dataset regenerated at the same
 path gets fresh statistics instead of the stale ones; ``save_stats``/``load_stats`` write and read a
-``{dataset name: DatasetStatistics}`` file that travels with a checkpoint.
+``{dataset name: DatasetStatistics}`` file that travels with a checkpoint, in OpenVLA's
+``dataset_statistics.json`` layout (plus each bound's ``low``/``high``); ``load_stats`` also reads
+OpenVLA's own files and openpi's ``norm_stats.json`` (``DatasetStatistics.to_openpi`` writes it).
 """
 from __future__ import annotations
 
@@ -66,9 +68,9 @@ class Bounds:
     q99: np.ndarray
     mean: np.ndarray
     std: np.ndarray
-    min: np.ndarray
-    max: np.ndarray
     mask: np.ndarray
+    min: Optional[np.ndarray] = None  # None only for statistics imported from openpi (which has none)
+    max: Optional[np.ndarray] = None
     low: Optional[np.ndarray] = None
     high: Optional[np.ndarray] = None
 
@@ -122,12 +124,16 @@ class Bounds:
 
     @classmethod
     def from_json(cls, d: Mapping[str, Any]) -> "Bounds":
-        optional = ("low", "high")
+        """Our JSON, or OpenVLA's / openpi's per-key statistics: ``mask`` defaults to
+        ``gripper_mask`` (OpenVLA's proprio and openpi's files have none), min/max/low/high to None."""
+        optional = ("low", "high", "min", "max", "mask")
         missing = [f.name for f in dataclasses.fields(cls) if f.name not in d and f.name not in optional]
         if missing:
             raise KeyError(f"normalization bounds lack keys {missing}")
-        return cls(**{f.name: np.asarray(d[f.name], bool if f.name == "mask" else np.float32)
-                      for f in dataclasses.fields(cls) if d.get(f.name) is not None})
+        values = {f.name: np.asarray(d[f.name], bool if f.name == "mask" else np.float32)
+                  for f in dataclasses.fields(cls) if d.get(f.name) is not None}
+        values.setdefault("mask", gripper_mask(values["q01"].shape[-1]))
+        return cls(**values)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -139,23 +145,52 @@ class DatasetStatistics:
     cache_key: str = ""
 
     def to_json(self) -> Dict[str, Any]:
+        """OpenVLA's ``dataset_statistics.json`` entry (action, proprio, num_transitions,
+        num_trajectories), plus our own keys: each bound's ``low``/``high`` (the range the policy
+        maps to [-1, 1]: a reader that normalizes over q01/q99 must use these instead when they
+        differ) and the cache key."""
         return {
             "action": self.action.to_json(),
-            "state": None if self.state is None else self.state.to_json(),
+            "proprio": None if self.state is None else self.state.to_json(),
             "num_transitions": int(self.num_transitions),
-            "num_episodes": int(self.num_episodes),
+            "num_trajectories": int(self.num_episodes),
             "cache_key": self.cache_key,
         }
 
     @classmethod
     def from_json(cls, d: Mapping[str, Any]) -> "DatasetStatistics":
+        """Reads ``to_json``'s form, OpenVLA's files and our earlier form ('state', 'num_episodes')."""
+        state = d.get("proprio", d.get("state"))
         return cls(
             action=Bounds.from_json(d["action"]),
-            state=None if d.get("state") is None else Bounds.from_json(d["state"]),
+            state=None if state is None else Bounds.from_json(state),
             num_transitions=int(d["num_transitions"]),
-            num_episodes=int(d["num_episodes"]),
+            num_episodes=int(d["num_trajectories"] if "num_trajectories" in d else d["num_episodes"]),
             cache_key=str(d.get("cache_key", "")),
         )
+
+    def to_openpi(self) -> Dict[str, Any]:
+        """openpi's ``norm_stats.json``: ``{"norm_stats": {"state": {mean, std, q01, q99}, "actions": ...}}``.
+
+        openpi normalizes over q01/q99 (or mean/std); for bounds whose range is another
+        (``low``/``high``, e.g. the rig's min/max actions) q01/q99 here are that range, so an
+        openpi client maps the policy's [-1, 1] outputs back exactly as we do.
+        """
+        def one(b: Bounds) -> Dict[str, Any]:
+            return {"mean": b.mean.tolist(), "std": b.std.tolist(), "q01": b.lo.tolist(), "q99": b.hi.tolist()}
+
+        stats = {"actions": one(self.action)}
+        if self.state is not None:
+            stats["state"] = one(self.state)
+        return {"norm_stats": stats}
+
+    @classmethod
+    def from_openpi(cls, d: Mapping[str, Any]) -> "DatasetStatistics":
+        """``to_openpi``'s form or an openpi ``norm_stats.json`` (transition counts unknown: 0)."""
+        stats = d["norm_stats"]
+        return cls(action=Bounds.from_json(stats["actions"]),
+                   state=None if stats.get("state") is None else Bounds.from_json(stats["state"]),
+                   num_transitions=0, num_episodes=0)
 
 
 def gripper_mask(dim: int) -> np.ndarray:
@@ -263,14 +298,20 @@ def save_stats(path, stats: Mapping[str, DatasetStatistics]) -> None:
 
 
 def load_stats(path) -> Dict[str, DatasetStatistics]:
-    """Reads a file written by ``save_stats``."""
+    """Reads ``save_stats``'s files, OpenVLA's ``dataset_statistics.json`` ({dataset: ...}) and
+    openpi's ``norm_stats.json`` (one dataset, named by its folder: ``assets/<name>/norm_stats.json``)."""
     path = pathlib.Path(path)
     if not path.exists():
         raise FileNotFoundError(f"dataset statistics file {path} does not exist")
-    raw = json.loads(path.read_text())
+    try:
+        raw = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}: not JSON ({e})") from e
     if not isinstance(raw, dict):
         raise ValueError(f"{path}: expected a JSON object {{dataset: statistics}}, got {type(raw).__name__}")
     try:
+        if "norm_stats" in raw:
+            return {path.parent.name: DatasetStatistics.from_openpi(raw)}
         return {name: DatasetStatistics.from_json(d) for name, d in raw.items()}
-    except (KeyError, TypeError) as e:
-        raise ValueError(f"{path}: malformed dataset statistics ({e})") from e
+    except (KeyError, TypeError, AttributeError) as e:
+        raise ValueError(f"{path}: malformed dataset statistics ({type(e).__name__}: {e})") from e

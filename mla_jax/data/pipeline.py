@@ -20,7 +20,7 @@ from mla_jax.data import standardize as std
 from mla_jax.data.config import DataConfig, DatasetConfig
 from mla_jax.data.errors import DataError
 from mla_jax.data.normalization import (MIN_RANGE, STATE_MARGIN, Bounds, DatasetStatistics, cache_key, dataset_fingerprint,
-                                        default_cache_dir, read_cached, write_cached)
+                                        default_cache_dir, load_stats, read_cached, write_cached)
 from mla_jax.data.registry import get_spec
 from mla_jax.data.samples import STAGES, SampleOptions, anchors_and_actions, episode_samples, sample_keys
 from mla_jax.data.text import tokenize_instructions
@@ -80,6 +80,8 @@ def dataset_statistics(
     dataset files' fingerprint (``normalization.dataset_fingerprint``: a dataset regenerated at
     the same path is recomputed).
     """
+    if config.statistics_file:
+        return statistics_from_file(config.statistics_file, [d.name for d in config.datasets])
     reader.quiet_tensorflow()
     cache_dir = pathlib.Path(config.stats_cache_dir) if config.stats_cache_dir else default_cache_dir()
     out = {}
@@ -93,6 +95,20 @@ def dataset_statistics(
             write_cached(cache_dir, ds_cfg.name, cached)
         out[ds_cfg.name] = cached
     return out
+
+
+def statistics_from_file(path, names: List[str]) -> Dict[str, DatasetStatistics]:
+    """``{name: statistics}`` for the datasets ``names`` from a statistics file (see
+    ``normalization.load_stats``); a file with one entry serves a single configured dataset
+    whatever its name (openpi's files name none)."""
+    found = load_stats(path)
+    if len(found) == 1 and len(names) == 1:
+        return {names[0]: next(iter(found.values()))}
+    missing = [n for n in names if n not in found]
+    if missing:
+        raise DataError(f"statistics file {path} has no entry for {missing} (it has {sorted(found)})",
+                        dataset=",".join(missing))
+    return {n: found[n] for n in names}
 
 
 def _compute_statistics(config, ds_cfg, builder, split, key) -> DatasetStatistics:

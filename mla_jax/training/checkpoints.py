@@ -9,8 +9,8 @@ A workdir holds ``checkpoints/<step>/`` with these items:
 * ``meta`` (JSON): the training config, the model config, the dataset statistics, the text
   tokenizer, and the number of batches the run has consumed (the data position to resume at).
 
-``config.json`` and ``dataset_statistics.json`` are also written at the workdir's top level for
-people to read.
+``config.json``, ``dataset_statistics.json`` (OpenVLA's format) and ``assets/<dataset>/norm_stats.json``
+(openpi's) are also written at the workdir's top level, for people and other stacks to read.
 
 Faults: orbax commits a step atomically (a save killed midway leaves only a temporary folder that
 is never listed), so the steps listed are whole unless a file was damaged afterwards. Resuming
@@ -241,14 +241,20 @@ class Checkpointer:
         return state, out["meta"]
 
     def write_readable(self, meta: dict) -> None:
-        """config.json / dataset_statistics.json at the workdir top (process 0)."""
+        """At the workdir top (process 0): config.json, the normalization as OpenVLA's
+        dataset_statistics.json and as openpi's assets/<dataset>/norm_stats.json."""
         if jax.process_index() != 0:
             return
         (self.workdir / "config.json").write_text(json.dumps(
             {"train": meta["train_config"], "model": meta["model_config"]}, indent=1))
-        if meta.get("dataset_statistics") is not None:
-            (self.workdir / "dataset_statistics.json").write_text(
-                json.dumps(meta["dataset_statistics"], indent=1))
+        stats = _stats_from_json(meta.get("dataset_statistics"))
+        if stats is not None:
+            from mla_jax.data.normalization import save_stats
+
+            save_stats(self.workdir / "dataset_statistics.json", stats)
+            for name, s in stats.items():
+                (self.workdir / "assets" / name).mkdir(parents=True, exist_ok=True)
+                (self.workdir / "assets" / name / "norm_stats.json").write_text(json.dumps(s.to_openpi(), indent=1))
 
     def wait(self) -> None:
         self.manager.wait_until_finished()

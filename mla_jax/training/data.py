@@ -189,6 +189,7 @@ def data_config(config, model: MLAConfig, dirs):
                       shuffle_buffer=int(config.data.shuffle_buffer),
                       privileged_state=bool(config.data.privileged_state),
                       action_bounds=str(config.data.get("action_bounds", "")),
+                      statistics_file=str(config.data.get("statistics_file", "")),
                       cache_samples=_cache_samples(config, dirs))
 
 
