@@ -191,3 +191,50 @@ def test_disk_full_during_a_save_keeps_the_previous_checkpoint(tmp_path, monkeyp
     monkeypatch.setattr(checkpoints.Checkpointer, "save", real_save)
     rest = run(tiny_config("pretrain", tmp_path / "part", steps=6))  # space freed: resume at 2
     np.testing.assert_allclose(rest["history"], full["history"][2:], rtol=1e-6)
+
+
+def test_skip_bad_episodes_leaves_them_out_and_counts_them(tmp_path, caplog):
+    import logging
+
+    from mla_jax.data import DataConfig, DatasetConfig, dataset_statistics, make_dataset
+    from mla_jax.data.errors import DataError
+    from mla_jax.sim import rlds_writer
+    from mla_jax.tokenizers.text import TextTokenizer
+    from test_rlds_writer import HW, N_POINTS, _episode
+
+    import tensorflow as tf
+
+    rng = np.random.default_rng(0)
+    episodes = [_episode(rng, 3, seed=i) for i in range(4)]
+    path = rlds_writer.write_rlds_dataset(episodes, tmp_path, "mla_rig_press_stamp", image_hw=HW, num_points=N_POINTS)
+    # as another writer might have stored it (ours refuses NaN): record 1, step 2, a NaN action
+    shard = _shard(path)
+    records = [r.numpy() for r in tf.data.TFRecordDataset(str(shard))]
+    example = tf.train.Example.FromString(records[1])
+    example.features.feature["steps/action"].float_list.value[2 * 7] = float("nan")
+    records[1] = example.SerializeToString()
+    with tf.io.TFRecordWriter(str(shard)) as writer:  # same sizes, so the shard check passes
+        for r in records:
+            writer.write(r)
+
+    def config(skip):
+        ds = DatasetConfig(name="mla_rig_press_stamp", path=str(path), action_source="recorded", anchors="all")
+        return DataConfig(datasets=(ds,), max_text_len=32, shuffle_buffer=0, stats_cache_dir=str(tmp_path / "stats"),
+                          skip_bad_episodes=skip)
+
+    def samples(cfg, statistics=None):
+        it = make_dataset(cfg, split="train", batch_size=1, seed=0, text_tokenizer=TextTokenizer.byte_level(),
+                          image_size=8, num_points=N_POINTS, num_arms=1, action_horizon=1, stage="sft",
+                          shuffle=False, repeat=False, statistics=statistics)
+        return [b.actions for b in it]
+
+    with pytest.raises(DataError, match=r"episode '[^']*__1'.*step 2.*key 'action'.*non-finite"):
+        dataset_statistics(config(False))
+    with caplog.at_level(logging.WARNING, logger="mla_jax.data.pipeline"):
+        stats = dataset_statistics(config(True))
+        assert stats["mla_rig_press_stamp"].num_episodes == 3
+        got = samples(config(True))
+    assert len(got) == 3 * 3 and all(np.isfinite(a).all() for a in got)  # 3 good episodes x 3 steps
+    assert sum("skipped bad episode 1 of dataset 'mla_rig_press_stamp'" in r.getMessage() for r in caplog.records) == 2
+    with pytest.raises(DataError, match="non-finite"):  # without the option the samples stop at it too
+        samples(config(False), statistics=stats)

@@ -173,6 +173,8 @@ class DataConfig:
     shuffle_buffer: samples held by the shuffle buffer (0 disables sample shuffling).
     episode_shuffle_buffer: episodes held by the episode shuffle buffer.
     stats_cache_dir: where normalization statistics are cached; None uses ~/.cache/mla_jax/data_stats.
+    skip_bad_episodes: an episode that fails its checks (missing key, wrong shape or dtype, NaN/inf) is
+      left out with a warning that counts it, instead of stopping with its error.
     statistics_file: take the normalization statistics from this file instead of computing them:
       a checkpoint's or OpenVLA's ``dataset_statistics.json`` (per dataset name) or openpi's
       ``norm_stats.json`` (one dataset; used for the only dataset configured).
@@ -196,6 +198,7 @@ class DataConfig:
     episode_shuffle_buffer: int = 64
     stats_cache_dir: Optional[str] = None
     statistics_file: str = ""
+    skip_bad_episodes: bool = False
     privileged_state: bool = False
     cache_samples: bool = False
     action_bounds: str = ""

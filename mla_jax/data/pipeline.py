@@ -9,6 +9,7 @@ Python side tokenizes the instructions and packs numpy ``Batch`` objects.
 """
 from __future__ import annotations
 
+import logging
 import pathlib
 from typing import Dict, Iterator, List, Optional
 
@@ -26,6 +27,8 @@ from mla_jax.data.samples import STAGES, SampleOptions, anchors_and_actions, epi
 from mla_jax.data.text import tokenize_instructions
 from mla_jax.types import (ACTION_DIM_PER_ARM, STATE_DIM_PER_ARM, TACTILE_DIM_PER_ARM, Batch, FutureTargets,
                            Observation)
+
+log = logging.getLogger(__name__)
 
 _DTYPES = {
     "image": tf.uint8, "future_image": tf.uint8, "future_foreground": tf.bool, "instruction": tf.string,
@@ -121,8 +124,16 @@ def _compute_statistics(config, ds_cfg, builder, split, key) -> DatasetStatistic
     acts: List[np.ndarray] = []
     states: List[np.ndarray] = []
     episodes = 0
+    skipped = 0
     for raw in reader.numpy_episodes(ds, dataset=ds_cfg.name):
-        ep = _standardize(raw, ds_cfg.name, spec, config.privileged_state)
+        try:
+            ep = _standardize(raw, ds_cfg.name, spec, config.privileged_state)
+        except DataError as e:
+            if not config.skip_bad_episodes:
+                raise
+            skipped += 1
+            log.warning("statistics: skipped bad episode %d of dataset %r: %s", skipped, ds_cfg.name, e)
+            continue
         _, actions, mask, _ = anchors_and_actions(ep, opts)
         acts.append(actions[:, 0][mask[:, 0]])
         if ep.state is not None:
@@ -218,7 +229,7 @@ def make_dataset(
             seed=seed + 7919 * i, shuffle=shuffle and not cache, episode_shuffle_buffer=config.episode_shuffle_buffer,
             repeat=repeat and not cache)
         per_episode = _episodes_to_samples(episodes, ds_cfg.name, spec, statistics[ds_cfg.name], opts, errors,
-                                           config.privileged_state)
+                                           config.privileged_state, config.skip_bad_episodes)
         if cache:
             # one pass of processing, then every epoch reshuffles the cached episodes
             per_episode = per_episode.cache()
@@ -241,10 +252,20 @@ def make_dataset(
 
 
 def _episodes_to_samples(episodes, name, spec, stats, opts: SampleOptions, errors: list,
-                         privileged: bool = False) -> tf.data.Dataset:
+                         privileged: bool = False, skip_bad: bool = False) -> tf.data.Dataset:
     structure = episodes.element_spec
     keys = sample_keys(opts.stage)
     tout = [_DTYPES.get(k, tf.float32) for k in keys]
+    skipped = []  # the bad episodes' errors, counted in the log (skip_bad)
+
+    def no_samples():
+        # one episode's zero samples, in the shapes and dtypes of real ones (images before resizing)
+        out = []
+        for k, dtype in zip(keys, tout):
+            shape = (0, 1, 1, 3) if k in ("image", "future_image") else (0,) + tuple(
+                1 if d is None else d for d in _sample_shape(k, opts)[1:])
+            out.append(np.zeros(shape, dtype.as_numpy_dtype) if k != "instruction" else np.zeros((0,), object))
+        return out
 
     def process(*flat):
         raw = tf.nest.pack_sequence_as(structure, list(flat))
@@ -253,6 +274,11 @@ def _episodes_to_samples(episodes, name, spec, stats, opts: SampleOptions, error
             ep = _standardize(raw, name, spec, privileged)
             out = episode_samples(ep, stats, opts)
         except DataError as e:
+            if skip_bad:
+                skipped.append(e)
+                log.warning("skipped bad episode %d of dataset %r (config.data.skip_bad_episodes): %s",
+                            len(skipped), name, e)
+                return no_samples()
             errors.append(e)
             raise
         return [out[k] for k in keys]

@@ -122,6 +122,8 @@ def default_config(stage: str) -> ml_collections.ConfigDict:
     # normalization from a file instead of the data: a checkpoint's or OpenVLA's dataset_statistics.json,
     # or openpi's norm_stats.json (e.g. to fine-tune with a deployed policy's normalization)
     c.data.statistics_file = ""
+    # leave out episodes that fail their checks (counted in the log) instead of stopping at the first
+    c.data.skip_bad_episodes = False
     c.data.privileged_state = False  # append the rig's object poses to the state (no perception needed)
     # '': the preset's ('bare' for the rig preset, else 'openvla'); 'openvla': "In: What action should
     # the robot take to ...?\nOut:"; 'bare': the instruction alone

@@ -190,6 +190,7 @@ def data_config(config, model: MLAConfig, dirs):
                       privileged_state=bool(config.data.privileged_state),
                       action_bounds=str(config.data.get("action_bounds", "")),
                       statistics_file=str(config.data.get("statistics_file", "")),
+                      skip_bad_episodes=bool(config.data.get("skip_bad_episodes", False)),
                       cache_samples=_cache_samples(config, dirs))
 
 
