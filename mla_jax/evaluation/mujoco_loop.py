@@ -41,6 +41,7 @@ from mla_jax.evaluation.rollout import Controller, EpisodeOutcome, PolicyBundle,
 from mla_jax.sim import control
 from mla_jax.sim import tactile as tactile_lib
 from mla_jax.sim.env import RigEnv, SimState
+from mla_jax.types import TACTILE_DIM_PER_ARM
 
 
 def _add_axis(tree):
@@ -76,7 +77,7 @@ class _CSteppedEnv:
         env = self.env
         last = self.pad_forces(data)[None]
         force = jnp.mean(jnp.concatenate([window_forces, last]), 0)
-        tac = tactile_lib.features_from_forces(force).reshape(env.num_arms, 12)
+        tac = tactile_lib.features_from_forces(force).reshape(env.num_arms, TACTILE_DIM_PER_ARM)
         info = env.task.update_info(prev.info, data, tac)
         key, _ = jax.random.split(prev.key)
         return SimState(data=data, step=prev.step + 1, key=key, info=info, tactile=tac, pad_force=force)

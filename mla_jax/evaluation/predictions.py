@@ -38,6 +38,8 @@ from typing import Any, Optional, Sequence
 
 import numpy as np
 
+from mla_jax.types import TACTILE_DIM_PER_ARM
+
 log = logging.getLogger(__name__)
 
 _BG = 255
@@ -425,9 +427,9 @@ def tactile_bars(pred: np.ndarray, true: np.ndarray, size: int) -> np.ndarray:
             height = int(round(abs(val) / scale * (mid - 2)))
             r0, r1 = (mid - height, mid) if val >= 0 else (mid + 1, mid + 1 + height)
             canvas[r0:r1, c0:c0 + width] = colour
-    if len(p) > 12:  # separate the arms
-        for a in range(1, len(p) // 12):
-            canvas[:, int(a * 12 * slot)] = 200
+    if len(p) > TACTILE_DIM_PER_ARM:  # separate the arms
+        for a in range(1, len(p) // TACTILE_DIM_PER_ARM):
+            canvas[:, int(a * TACTILE_DIM_PER_ARM * slot)] = 200
     return canvas
 
 

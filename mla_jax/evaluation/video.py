@@ -12,6 +12,8 @@ import pathlib
 import imageio.v3 as iio
 import numpy as np
 
+from mla_jax.types import TACTILE_DIM_PER_ARM
+
 # (index in the 12-value per-arm layout, RGB colour)
 _TRACES = ((0, (230, 60, 60)), (6, (60, 110, 230)), (1, (240, 170, 50)), (7, (60, 190, 120)))
 
@@ -44,7 +46,7 @@ def tactile_video_frames(frames: np.ndarray, tactile: np.ndarray, force_scale: f
     tactile = np.asarray(tactile, np.float32)
     if frames.ndim != 4 or frames.shape[-1] != 3:
         raise ValueError(f"frames must be uint8[T, H, W, 3], got shape {frames.shape}")
-    if tactile.ndim != 3 or tactile.shape[-1] != 12 or tactile.shape[0] != frames.shape[0]:
+    if tactile.ndim != 3 or tactile.shape[-1] != TACTILE_DIM_PER_ARM or tactile.shape[0] != frames.shape[0]:
         raise ValueError(f"tactile must be f32[T={frames.shape[0]}, A, 12], got shape {tactile.shape}")
     if frames.dtype != np.uint8:
         frames = (np.clip(frames, 0.0, 1.0) * 255).astype(np.uint8)

@@ -31,6 +31,7 @@ from mla_jax.sim import camera as camera_lib
 from mla_jax.sim import control, tactile as tactile_lib
 from mla_jax.sim.scene import ARM_JOINTS, PhysicsSpec, SceneInfo, build_scene
 from mla_jax.sim.task_api import Task, TaskInit
+from mla_jax.types import TACTILE_DIM_PER_ARM
 
 
 @flax.struct.dataclass
@@ -155,7 +156,7 @@ class RigEnv:
         )
 
     def _tactile(self, force: jax.Array) -> jax.Array:
-        return tactile_lib.features_from_forces(force).reshape(self.scene.num_arms, 12)
+        return tactile_lib.features_from_forces(force).reshape(self.scene.num_arms, TACTILE_DIM_PER_ARM)
 
     def step(self, state: SimState, action: jax.Array) -> SimState:
         """One control step. action: f32[A*7] (see ``mla_jax.sim.control``)."""
@@ -204,7 +205,7 @@ class RigEnv:
         if self.tactile_noise_std > 0:
             tac = tactile_lib.features_from_forces(
                 state.pad_force, noise_std=self.tactile_noise_std, key=jax.random.fold_in(state.key, 1)
-            ).reshape(scene.num_arms, 12)
+            ).reshape(scene.num_arms, TACTILE_DIM_PER_ARM)
         else:
             tac = state.tactile
         qadr = jnp.array([q for a in scene.arms for q in a.joint_qpos_adr])

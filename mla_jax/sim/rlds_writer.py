@@ -36,14 +36,13 @@ from typing import Any, Callable, Iterable, Iterator, Mapping
 
 import numpy as np
 
+from mla_jax.types import ACTION_DIM_PER_ARM, STATE_DIM_PER_ARM, TACTILE_DIM_PER_ARM
+
 DATASET_VERSION = "1.0.0"
 SPLIT = "train"
 DATASET_PREFIX = "mla_rig_"
 
 JOINTS_PER_ARM = 9  # 7 arm joints + 2 finger joints
-ACTION_DIM_PER_ARM = 7
-STATE_DIM_PER_ARM = 7
-TACTILE_DIM_PER_ARM = 12
 
 _NAME_RE = re.compile(r"^[a-z][a-z0-9_]*$")
 

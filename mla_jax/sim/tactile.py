@@ -42,6 +42,7 @@ from mujoco import mjx
 from mujoco.mjx._src import support
 
 from mla_jax.sim.scene import ArmInfo
+from mla_jax.types import TACTILE_DIM_PER_ARM
 
 TACTILE_SATURATION = 50.0  # newtons: a pad reports at most this much normal / tangential force
 # newtons of tangential force below which cos/sin(theta) read 0. The smallest shear a task means
@@ -167,4 +168,4 @@ def tactile_readings(
     """
     pads, sites = arm_pad_ids(arms)
     feats = pad_tactile(m, d, pads, sites, noise_std=noise_std, key=key, saturation=saturation)
-    return feats.reshape(len(arms), 12)
+    return feats.reshape(len(arms), TACTILE_DIM_PER_ARM)
