@@ -31,7 +31,7 @@ from mla_jax.sim import camera as camera_lib
 from mla_jax.sim import control, tactile as tactile_lib
 from mla_jax.sim.scene import ARM_JOINTS, PhysicsSpec, SceneInfo, build_scene
 from mla_jax.sim.task_api import Task, TaskInit
-from mla_jax.types import TACTILE_DIM_PER_ARM
+from mla_jax.types import ACTION_DIM_PER_ARM, TACTILE_DIM_PER_ARM
 
 
 @flax.struct.dataclass
@@ -101,6 +101,8 @@ class RigEnv:
             extra_xml=getattr(task, "extra_xml", ""),
         )
         self.mj_model = mujoco.MjModel.from_xml_string(self.xml)
+        if hasattr(task, "bind"):  # a BoundTask: its ids are resolved once, here, not inside a trace
+            task.bind(self.mj_model, self.scene)
         self.mjx_model = mjx.put_model(self.mj_model)
         self.control_dt = control_dt
         self.substeps = substeps
@@ -122,7 +124,7 @@ class RigEnv:
 
     @property
     def action_dim(self) -> int:
-        return 7 * self.scene.num_arms
+        return ACTION_DIM_PER_ARM * self.scene.num_arms
 
     @property
     def instruction(self) -> str:

@@ -4,13 +4,14 @@ A task is any object with the attributes and methods of ``Task``; the environmen
 (``mla_jax.sim.env.make_env``) builds the scene from it and calls its functions inside the
 jitted, vmapped step, so they must be pure JAX on arrays (no Python branching on values).
 
-Timing: ``init`` runs inside ``reset``; ``update_info`` runs at the end of every control step
+Tasks that read ids of their model derive from ``BoundTask``: the environment binds them once,
+when it is built. Timing: ``init`` runs inside ``reset``; ``update_info`` runs at the end of every control step
 (after physics, with that step's tactile readings); ``success``/``progress`` read the state after
 any step. ``episode_length`` counts control steps.
 """
 from __future__ import annotations
 
-from typing import Dict, Protocol, Sequence, Union, runtime_checkable
+from typing import Dict, Optional, Protocol, Sequence, Union, runtime_checkable
 
 import flax.struct
 import jax
@@ -63,6 +64,32 @@ class Task(Protocol):
 
     def progress(self, info: Info, data: mjx.Data) -> jax.Array:
         """f32[] in [0, 1]: how far along the task is (for partial-credit reports)."""
+
+
+class BoundTask:
+    """Base of tasks that read MuJoCo ids of their model (bodies, geoms, qpos addresses).
+
+    ``bind(model, scene)`` resolves them once, when the environment is built (``RigEnv`` calls it,
+    as mujoco_playground's ``_post_init`` does), and keeps them as ``ids``: the task's functions and
+    its scripted expert read ``ids``, static ints, never a lookup inside traced code. Subclasses
+    implement ``lookup(model, scene) -> dict``.
+    """
+
+    _ids: Optional[dict] = None
+
+    def lookup(self, model: mujoco.MjModel, scene: SceneInfo) -> dict:
+        raise NotImplementedError(f"{type(self).__name__}.lookup(model, scene) -> dict of the ids it reads")
+
+    def bind(self, model: mujoco.MjModel, scene: SceneInfo) -> dict:
+        self._ids = self.lookup(model, scene)
+        return self._ids
+
+    @property
+    def ids(self) -> dict:
+        if self._ids is None:
+            raise RuntimeError(f"{type(self).__name__} is not bound to a model yet: build its environment with "
+                               "make_env(task), or call task.bind(model, scene)")
+        return self._ids
 
 
 class FreeTask:

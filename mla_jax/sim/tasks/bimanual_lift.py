@@ -39,7 +39,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mla_jax.sim.scene import CameraSpec, GeomSpec, ObjectSpec
-from mla_jax.sim.task_api import TaskInit
+from mla_jax.sim.task_api import BoundTask, TaskInit
 from mla_jax.sim.tasks import _common
 
 LIFT_HEIGHT = 0.08  # metres the box centre must rise
@@ -65,7 +65,7 @@ MAX_YAW = 0.3  # heading of the box's long axis away from world y
 CAMERA = CameraSpec("front", pos=(1.286, 0.45, 1.019), lookat=(0.49, -0.01, 0.1), fovy=25.1)
 
 
-class BimanualLift:
+class BimanualLift(BoundTask):
     name = "bimanual_lift"
     num_arms = 2
     instruction = "lift the long box with both hands and keep it level"
@@ -83,22 +83,14 @@ class BimanualLift:
                 GeomSpec("box", CAP_HALF, pos=(0, y, CAP_Z), rgba=grip, mass=CAP_MASS, name=f"box_cap{k}"),
             ]
         self.objects = (ObjectSpec("box", tuple(geoms), pos=(0.5, 0.0, BOX_HALF[2])),)
-        self._bound = None
 
-    def bind(self, model, scene):
-        """Resolves the ids this task reads (static ints); called by ``init``."""
+    def lookup(self, model, scene) -> dict:
+        """The ids this task reads (static ints); ``bind`` stores them as ``ids``."""
         b = scene.object_body_ids["box"]
-        self._bound = dict(body=b, adr=_common.free_joint_qpos_adr(model, b))
-        return self._bound
-
-    @property
-    def ids(self):
-        if self._bound is None:
-            raise RuntimeError("BimanualLift is not bound to a model yet (make_env(task) binds it on reset)")
-        return self._bound
+        return dict(body=b, adr=_common.free_joint_qpos_adr(model, b))
 
     def init(self, key, model, scene) -> TaskInit:
-        ids = self.bind(model, scene)
+        ids = self.ids
         k_pos, k_yaw = jax.random.split(key)
         xy = _common.uniform(k_pos, (BOX_X[0], BOX_Y[0]), (BOX_X[1], BOX_Y[1]))
         qpos = jnp.asarray(scene.home_qpos, jnp.float32)

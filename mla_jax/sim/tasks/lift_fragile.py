@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 
 from mla_jax.sim.scene import CameraSpec, GeomSpec, ObjectSpec
-from mla_jax.sim.task_api import TaskInit
+from mla_jax.sim.task_api import BoundTask, TaskInit
 from mla_jax.sim.tasks import _common
 
 BREAK_FORCE = 7.0  # newtons on either pad
@@ -29,7 +29,7 @@ MAX_YAW = 0.5
 CAMERA = CameraSpec("front", pos=(0.95, 0.791, 1.019), lookat=(0.49, -0.005, 0.1), fovy=20.8)
 
 
-class LiftFragile:
+class LiftFragile(BoundTask):
     name = "lift_fragile"
     num_arms = 1
     instruction = "gently lift the fragile box"
@@ -45,21 +45,13 @@ class LiftFragile:
                 pos=(0.5, 0.0, OBJECT_HALF[2]),
             ),
         )
-        self._bound = None
 
-    def bind(self, model, scene):
+    def lookup(self, model, scene) -> dict:
         b = scene.object_body_ids["fragile"]
-        self._bound = dict(body=b, adr=_common.free_joint_qpos_adr(model, b))
-        return self._bound
-
-    @property
-    def ids(self):
-        if self._bound is None:
-            raise RuntimeError("LiftFragile is not bound to a model yet (make_env(task) binds it on reset)")
-        return self._bound
+        return dict(body=b, adr=_common.free_joint_qpos_adr(model, b))
 
     def init(self, key, model, scene) -> TaskInit:
-        ids = self.bind(model, scene)
+        ids = self.ids
         k_pos, k_yaw = jax.random.split(key)
         xy = _common.uniform(k_pos, (OBJECT_X[0], OBJECT_Y[0]), (OBJECT_X[1], OBJECT_Y[1]))
         qpos = jnp.asarray(scene.home_qpos, jnp.float32)

@@ -41,7 +41,7 @@ import jax
 import jax.numpy as jnp
 
 from mla_jax.sim.scene import CameraSpec
-from mla_jax.sim.task_api import TaskInit
+from mla_jax.sim.task_api import BoundTask, TaskInit
 from mla_jax.sim.tasks import _common
 
 PLATE_HALF = (0.06, 0.06, 0.004)  # board half-extents
@@ -128,7 +128,7 @@ def objects_xml() -> str:
 CAMERA = CameraSpec("front", pos=(0.94, 0.841, 1.019), lookat=(0.48, 0.045, 0.1), fovy=23.2)
 
 
-class PlaceDishRack:
+class PlaceDishRack(BoundTask):
     name = "place_dish_rack"
     num_arms = 1
     instruction = "put the plate upright in the dish rack"
@@ -137,14 +137,13 @@ class PlaceDishRack:
 
     def __init__(self):
         self.objects = objects_xml()
-        self._bound = None
 
-    def bind(self, model, scene):
-        """Resolves the ids this task reads (static ints); called by ``init``."""
+    def lookup(self, model, scene) -> dict:
+        """The ids this task reads (static ints); ``bind`` stores them as ``ids``."""
         b = scene.object_body_ids
         gid = lambda n: int(model.geom(n).id)
         plate_jnt = int(model.body_jntadr[b["plate"]])
-        self._bound = dict(
+        return dict(
             plate=b["plate"],
             rack=b["rack"],
             plate_adr=_common.free_joint_qpos_adr(model, b["plate"]),
@@ -155,16 +154,9 @@ class PlaceDishRack:
             base=gid("rack_base"),
             walls=(gid("rack_wall_a"), gid("rack_wall_b")),
         )
-        return self._bound
-
-    @property
-    def ids(self):
-        if self._bound is None:
-            raise RuntimeError("PlaceDishRack is not bound to a model yet (make_env(task) binds it on reset)")
-        return self._bound
 
     def init(self, key, model, scene) -> TaskInit:
-        ids = self.bind(model, scene)
+        ids = self.ids
         k_side, k_p, k_r, k_yp, k_yr = jax.random.split(key, 5)
         side = jnp.where(jax.random.bernoulli(k_side), 1.0, -1.0)
         p = _common.uniform(k_p, (PLATE_X[0], PLATE_Y[0]), (PLATE_X[1], PLATE_Y[1]))

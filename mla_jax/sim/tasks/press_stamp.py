@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 
 from mla_jax.sim.scene import CameraSpec, GeomSpec, ObjectSpec
-from mla_jax.sim.task_api import TaskInit
+from mla_jax.sim.task_api import BoundTask, TaskInit
 from mla_jax.sim.tasks import _common
 
 PRESS_THRESHOLD = 8.0  # newtons between the stamp face and the paper
@@ -37,7 +37,7 @@ MAX_YAW = 0.4
 CAMERA = CameraSpec("front", pos=(0.955, 0.816, 1.019), lookat=(0.495, 0.02, 0.1), fovy=22.6)
 
 
-class PressStamp:
+class PressStamp(BoundTask):
     name = "press_stamp"
     num_arms = 1
     instruction = "press the stamp onto the paper"
@@ -67,13 +67,12 @@ class PressStamp:
                 pos=(0.5, 0.1, PAPER_HALF[2]),
             ),
         )
-        self._bound = None
 
-    def bind(self, model, scene):
-        """Resolves the ids this task reads (static ints); called by ``init``."""
+    def lookup(self, model, scene) -> dict:
+        """The ids this task reads (static ints); ``bind`` stores them as ``ids``."""
         b = scene.object_body_ids
         gid = lambda n: int(model.geom(n).id)
-        self._bound = dict(
+        return dict(
             stamp=b["stamp"],
             paper=b["paper"],
             stamp_adr=_common.free_joint_qpos_adr(model, b["stamp"]),
@@ -81,16 +80,9 @@ class PressStamp:
             face=gid("stamp_face"),
             sheet=gid("paper_sheet"),
         )
-        return self._bound
-
-    @property
-    def ids(self):
-        if self._bound is None:
-            raise RuntimeError("PressStamp is not bound to a model yet (make_env(task) binds it on reset)")
-        return self._bound
 
     def init(self, key, model, scene) -> TaskInit:
-        ids = self.bind(model, scene)
+        ids = self.ids
         k_side, k_s, k_p, k_ys, k_yp = jax.random.split(key, 5)
         side = jnp.where(jax.random.bernoulli(k_side), 1.0, -1.0)
         s = _common.uniform(k_s, (STAMP_X[0], SIDE_Y[0]), (STAMP_X[1], SIDE_Y[1]))

@@ -63,7 +63,7 @@ import jax
 import jax.numpy as jnp
 
 from mla_jax.sim.scene import CameraSpec
-from mla_jax.sim.task_api import TaskInit
+from mla_jax.sim.task_api import BoundTask, TaskInit
 from mla_jax.sim.tasks import _common
 
 NUM_CELLS = 3
@@ -153,7 +153,7 @@ def _fragment() -> str:
 CAMERA = CameraSpec("front", pos=(0.995, 0.796, 1.019), lookat=(0.535, 0, 0.1), fovy=24.5)
 
 
-class WipeBoard:
+class WipeBoard(BoundTask):
     name = "wipe_board"
     num_arms = 1
     instruction = "wipe the marked cells off the board with the eraser"
@@ -162,13 +162,12 @@ class WipeBoard:
 
     def __init__(self):
         self.objects = _fragment()
-        self._bound = None
 
-    def bind(self, model, scene):
-        """Resolves the ids this task reads (static ints); called by ``init``."""
+    def lookup(self, model, scene) -> dict:
+        """The ids this task reads (static ints); ``bind`` stores them as ``ids``."""
         b = scene.object_body_ids
         jadr = lambda n: int(model.jnt_qposadr[model.joint(n).id])
-        self._bound = dict(
+        return dict(
             eraser=b["eraser"],
             board=b["board"],
             felt_body=int(model.body("eraser_felt").id),
@@ -178,16 +177,9 @@ class WipeBoard:
             felt=int(model.geom("eraser_felt").id),
             board_surface=int(model.geom("board_surface").id),
         )
-        return self._bound
-
-    @property
-    def ids(self):
-        if self._bound is None:
-            raise RuntimeError("WipeBoard is not bound to a model yet (make_env(task) binds it on reset)")
-        return self._bound
 
     def init(self, key, model, scene) -> TaskInit:
-        ids = self.bind(model, scene)
+        ids = self.ids
         k_side, k_b, k_e, k_yb, k_ye, k_zb = jax.random.split(key, 6)
         side = jnp.where(jax.random.bernoulli(k_side), 1.0, -1.0)
         b = _common.uniform(k_b, (BOARD_X[0], BOARD_SIDE_Y[0]), (BOARD_X[1], BOARD_SIDE_Y[1]))
