@@ -3,6 +3,7 @@
 Each test is a row of the README's fault table: it damages something the way a crash, a full disk
 or a user would, and checks what happens and that nothing is lost.
 """
+import dataclasses
 import logging
 import os
 import pathlib
@@ -238,3 +239,12 @@ def test_skip_bad_episodes_leaves_them_out_and_counts_them(tmp_path, caplog):
     assert sum("skipped bad episode 1 of dataset 'mla_rig_press_stamp'" in r.getMessage() for r in caplog.records) == 2
     with pytest.raises(DataError, match="non-finite"):  # without the option the samples stop at it too
         samples(config(False), statistics=stats)
+    # a dataset with nothing usable left is an error that names it, not an empty run
+    records = [r.numpy() for r in tf.data.TFRecordDataset(str(shard))]
+    with tf.io.TFRecordWriter(str(shard)) as writer:
+        for r in records:
+            example = tf.train.Example.FromString(r)
+            example.features.feature["steps/action"].float_list.value[0] = float("inf")
+            writer.write(example.SerializeToString())
+    with pytest.raises(DataError, match=r"\[dataset 'mla_rig_press_stamp'\] no actions in split 'train'"):
+        dataset_statistics(dataclasses.replace(config(True), stats_cache_dir=str(tmp_path / "stats2")))
