@@ -312,9 +312,9 @@ def test_remote_rig_client_scores_what_the_fused_evaluator_scores(checkpoint, tm
     from mla_jax.sim.tasks import get_task
 
     policy = ServedPolicy(checkpoint, max_batch=2)
-    policy.config = dataclasses.replace(policy.config, prediction_type="sample", clip_sample=True)
+    policy.bundle = dataclasses.replace(policy.bundle, config=dataclasses.replace(
+        policy.config, prediction_type="sample", clip_sample=True))
     policy._model = type(policy._model)(policy.config)
-    policy.bundle = dataclasses.replace(policy.bundle, config=policy.config)
     srv, shutdown = _serving(policy, max_wait_ms=1.0)
     try:
         with PolicyClient(f"ws://127.0.0.1:{srv.port}") as client:

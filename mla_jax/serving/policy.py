@@ -85,14 +85,7 @@ class ServedPolicy:
         from mla_jax.evaluation.bundle import load_policy_bundle
 
         self.checkpoint = pathlib.Path(checkpoint)
-        self.bundle = bundle = load_policy_bundle(checkpoint, dataset=dataset, ema=ema)
-        self.dataset = bundle.dataset
-        self.config = bundle.config
-        self.params = bundle.params
-        self.tokenizer = bundle.tokenizer
-        self.inputs = bundle.used_inputs
-        self.privileged_state = bundle.privileged_state
-        self.execute_steps = bundle.execute_steps
+        self.bundle = load_policy_bundle(checkpoint, dataset=dataset, ema=ema)
         self.num_steps = int(num_steps or self.config.num_ddim_steps)
         self.max_batch = int(max_batch)
         if self.max_batch < 1:
@@ -103,6 +96,14 @@ class ServedPolicy:
         self._key = jax.random.key(seed)
         self._key_lock = threading.Lock()
         self.specs = self._field_specs()
+
+    @property
+    def config(self):
+        return self.bundle.config
+
+    @property
+    def inputs(self) -> tuple:
+        return self.bundle.used_inputs
 
     # -- what the policy expects ---------------------------------------------------------------
 
@@ -117,7 +118,7 @@ class ServedPolicy:
             specs["observation/point_cloud"] = FieldSpec("observation/point_cloud", (None, 3), "f")
         if "tactile" in used:
             specs["observation/tactile"] = FieldSpec("observation/tactile", (a, TACTILE_DIM_PER_ARM), "f")
-        if self.privileged_state:
+        if self.bundle.privileged_state:
             objects = cfg.state_dim - STATE_DIM_PER_ARM * a
             specs["observation/object_pose"] = FieldSpec("observation/object_pose", (objects,), "f")
         return specs
@@ -127,7 +128,7 @@ class ServedPolicy:
         return {
             "policy": "mla_jax",
             "checkpoint": str(self.checkpoint),
-            "dataset": self.dataset,
+            "dataset": self.bundle.dataset,
             "inputs": list(self.inputs),
             "observation": {k: s.describe() for k, s in self.specs.items()},
             "optional": list(OPTIONAL_KEYS),
@@ -135,7 +136,7 @@ class ServedPolicy:
             "action": {"shape": [self.config.action_horizon, self.config.action_dim], "dtype": "float32",
                        "layout": "per arm: end-effector delta xyz (m), delta Euler xyz (rad), gripper "
                                  "(1 closed, 0 open); one action per control step",
-                       "execute_steps": self.execute_steps},
+                       "execute_steps": self.bundle.execute_steps},
             "action_horizon": self.config.action_horizon,
             "control_hz": CONTROL_HZ,
             "num_arms": self.config.num_arms,
@@ -209,7 +210,7 @@ class ServedPolicy:
             intrinsics=np.broadcast_to(np.eye(3, dtype=np.float32), (size, 3, 3)),
             extrinsics=np.broadcast_to(np.eye(4, dtype=np.float32), (size, 4, 4)),
             object_pose=objects)
-        tokens, mask = self.tokenizer.batch_encode([r["prompt"] for r in padded], self.config.max_text_len,
+        tokens, mask = self.bundle.tokenizer.batch_encode([r["prompt"] for r in padded], self.config.max_text_len,
                                                    truncate=True)
         return rig, np.asarray(tokens, np.int32), np.asarray(mask, bool)
 
@@ -227,7 +228,7 @@ class ServedPolicy:
             chunk = requests[start:start + self.max_batch]
             size = next(b for b in self.buckets if b >= len(chunk))
             rig, tokens, mask = self._stack(chunk, size)
-            actions = self._infer(self.params, rig, tokens, mask, self._next_key())
+            actions = self._infer(self.bundle.params, rig, tokens, mask, self._next_key())
             out.append(np.asarray(actions, np.float32)[: len(chunk)])
         return np.concatenate(out)
 

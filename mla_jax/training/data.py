@@ -143,7 +143,12 @@ def text_tokenizer(config, model: MLAConfig):
     if name == "bytes":
         tok = TextTokenizer.byte_level(prompt_template=template)
     elif name == "rig_words":
-        tok = TextTokenizer.word_level(rig_instructions(), prompt_template=template)
+        instructions = rig_instructions()
+        tok = TextTokenizer.word_level(instructions, prompt_template=template)
+        longest = max(len(tok.encode(tok.prompt(i))) for i in instructions)
+        if longest > model.max_text_len:
+            log.warning("config.data.tokenizer='rig_words': the longest rig instruction is %d tokens, over the "
+                        "model's %d text slots (it will be cut)", longest, model.max_text_len)
     elif name.endswith(".model") or pathlib.Path(name).expanduser().exists():
         tok = TextTokenizer.from_sentencepiece(pathlib.Path(name).expanduser(), prompt_template=template)
     else:
@@ -152,10 +157,6 @@ def text_tokenizer(config, model: MLAConfig):
     if tok.vocab_size > model.llama.vocab_size:
         raise ConfigError(f"config.data.tokenizer: its vocabulary ({tok.vocab_size}) exceeds the model's "
                           f"llama.vocab_size ({model.llama.vocab_size}) for preset {config.model.preset!r}")
-    longest = max(len(tok.encode(tok.prompt(i))) for i in rig_instructions()) if name == "rig_words" else 0
-    if longest > model.max_text_len:
-        log.warning("config.data.tokenizer=%r: the longest rig instruction is %d tokens, over the preset's "
-                    "%d text slots (it will be cut)", name, longest, model.max_text_len)
     return tok
 
 

@@ -15,12 +15,12 @@ import jax.numpy as jnp
 import ml_collections
 import optax
 
+from mla_jax.model.config import MLAConfig
 from mla_jax.training import checkpoints as ckpt_lib
 from mla_jax.training import sharding as shard_lib
 from mla_jax.training.config import model_config, validate
 from mla_jax.training.data import make_source, synthetic_batch
 from mla_jax.training.logging_utils import MetricsWriter
-from mla_jax.model.config import MLAConfig
 from mla_jax.training.objective import TrainModules, build_modules
 from mla_jax.training.optimizer import learning_rate_schedule, make_optimizer
 from mla_jax.training.state import (create_state, init_boxed_params, init_params,
