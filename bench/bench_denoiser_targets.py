@@ -136,7 +136,7 @@ def main(argv=None) -> int:
         if regression:
             y = net.apply(params, obs)
         else:
-            x_T = jax.random.normal(key, (obs.shape[0], ys.shape[1]))
+            x_T = diffusion.gaussian(key, (obs.shape[0], ys.shape[1]))  # one key per environment
             denoise = lambda x, t: net.apply(params, obs, x, t.astype(jnp.float32))
             y = diffusion.sample(denoise, schedule, x_T, args.ddim_steps, spacing=args.spacing,
                                  prediction_type=args.prediction, clip_sample=not args.no_clip)

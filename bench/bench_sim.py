@@ -181,11 +181,12 @@ def task_compile_times(args) -> dict:
         states = jax.vmap(env.reset)(keys)
         actions = jnp.zeros((b, env.action_dim))
         _, t_step = _compile(jax.vmap(env.step), states, actions)
-        rollout = make_expert_rollout(env, make_expert(env), env.episode_length, observe=True)
-        t = time.perf_counter()
-        compiled = rollout.lower(keys).compile()
-        t_rollout = time.perf_counter() - t
-        t_run = _timed(lambda: compiled(keys), 1)
+        # one device: the compile time of the program itself (bench_sim_devices.py splits it)
+        rollout = make_expert_rollout(env, make_expert(env), env.episode_length, observe=True,
+                                      devices=jax.devices()[:1])
+        t_first = _timed(lambda: rollout(keys), 1)
+        t_run = _timed(lambda: rollout(keys), 1)
+        t_rollout = t_first - t_run
         out[name] = {
             "num_arms": env.num_arms,
             "episode_length": env.episode_length,

@@ -3,15 +3,41 @@
 MJX kinematics of deep chains (a 7-DoF arm plus gripper) slows down by orders of
 magnitude on CPU with jax >= 0.7 unless XLA's CPU fusion emitters are off
 (google-deepmind/mujoco#2957). The flag only affects the CPU backend.
+
+The host's cores are also exposed as several CPU devices (``--xla_force_host_platform_device_count``),
+so that batched simulation (:mod:`mla_jax.sim.batching`) and data-parallel training split their
+batch over them: one CPU device runs a vmapped MJX program on about one core's worth of threads,
+while programs that do not shard still use every core through the shared intra-op pool.
+``MLA_JAX_HOST_DEVICES=N`` sets the count (``1`` turns the split off); the default is the core
+count, at most ``MAX_HOST_DEVICES``. Accelerator backends are unaffected.
 """
 import os
 import sys
 
 CPU_FLAGS = ("--xla_cpu_use_fusion_emitters=false",)
+HOST_DEVICES_FLAG = "--xla_force_host_platform_device_count"
+HOST_DEVICES_ENV = "MLA_JAX_HOST_DEVICES"
+MAX_HOST_DEVICES = 8
+
+
+def host_device_count() -> int:
+    """The number of CPU devices to expose: ``MLA_JAX_HOST_DEVICES`` or the core count (capped)."""
+    value = os.environ.get(HOST_DEVICES_ENV, "")
+    if value:
+        try:
+            n = int(value)
+        except ValueError:
+            raise ValueError(f"{HOST_DEVICES_ENV}={value!r} is not an integer (1 turns the split off)") from None
+        if n < 1:
+            raise ValueError(f"{HOST_DEVICES_ENV}={value!r} must be >= 1")
+        return n
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return max(1, min(cores, MAX_HOST_DEVICES))
 
 
 def apply_xla_flags() -> None:
-    """Adds CPU_FLAGS to XLA_FLAGS unless jax is already imported or the user set them.
+    """Adds CPU_FLAGS and the host device count to XLA_FLAGS unless jax is already imported or
+    the user set them.
 
     Also quiets TensorFlow's C++ logging (the data pipeline only reads records with it) to
     warnings and errors, unless TF_CPP_MIN_LOG_LEVEL is set.
@@ -24,4 +50,6 @@ def apply_xla_flags() -> None:
         name = flag.split("=")[0]
         if name not in flags:
             flags = f"{flags} {flag}".strip()
+    if HOST_DEVICES_FLAG not in flags:
+        flags = f"{flags} {HOST_DEVICES_FLAG}={host_device_count()}".strip()
     os.environ["XLA_FLAGS"] = flags

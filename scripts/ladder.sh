@@ -62,8 +62,11 @@ case "$RUNG" in
     # The token-level contrastive loss at the paper's weight 1 dominated the first 1.5k steps'
     # gradients (global norm 3.5-5 against the diffusion loss's 0.2-0.5, under a clip at 1), so
     # the action loss learned at a fraction of its rate; 0.1 puts the two on one scale.
+    # One device: on a 2-core CPU the rig preset's step at batch 32 took 363-411 ms on one device
+    # against 403-453 ms split over the two host devices (bench/bench_rung_step.py), where the
+    # tiny preset's gains 1.65x from the split (71 vs 43 ms at batch 64).
     rung=(--config.model.preset="${PRESET:-rig}" --config.model.num_arms="$arms"
-          --config.loss.contrastive_weight="${CONTRAST:-0.1}") ;;
+          --config.loss.contrastive_weight="${CONTRAST:-0.1}" --config.mesh.data="${MESH_DATA:-1}") ;;
   *) echo "unknown RUNG=$RUNG (privileged | full)" >&2; exit 2 ;;
 esac
 

@@ -8,6 +8,9 @@ _flags = os.environ.get("XLA_FLAGS", "")
 if "xla_force_host_platform_device_count" not in _flags:
     _flags += " --xla_force_host_platform_device_count=4"
 os.environ["XLA_FLAGS"] = _flags.strip()
+# Environment batches stay on one device in the suite (its compile times were sized that way);
+# tests/test_sim_batching.py splits them over devices explicitly.
+os.environ.setdefault("MLA_JAX_ENV_DEVICES", "1")
 
 import mla_jax  # noqa: E402,F401  (adds the CPU fusion-emitter flag before jax is imported)
 import jax  # noqa: E402

@@ -5,6 +5,8 @@ seconds per call on CPU with jax >= 0.7; with it, about a millisecond. XLA abort
 flags, so running any jitted function at all also checks that the flag still exists.
 """
 import os
+import subprocess
+import sys
 import time
 
 import mla_jax  # noqa: F401  (sets the flag before jax is imported)
@@ -45,3 +47,26 @@ def test_deep_chain_forward_is_fast():
     dc.qpos[:] = 0.1
     mujoco.mj_forward(m, dc)
     np.testing.assert_allclose(np.asarray(fwd(d).xpos), dc.xpos, atol=1e-5)
+
+
+def _devices_in_a_fresh_process(**env_vars) -> subprocess.CompletedProcess:
+    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "MLA_JAX_HOST_DEVICES")}
+    env.update(env_vars, JAX_PLATFORMS="cpu")
+    code = "import mla_jax, jax, os; print(jax.device_count(), os.environ['XLA_FLAGS'])"
+    return subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+
+
+def test_host_cores_become_devices_unless_turned_off():
+    from mla_jax._xla_env import MAX_HOST_DEVICES
+
+    cores = len(os.sched_getaffinity(0))
+    out = _devices_in_a_fresh_process()
+    assert out.returncode == 0, out.stderr
+    assert int(out.stdout.split()[0]) == min(cores, MAX_HOST_DEVICES)
+    assert int(_devices_in_a_fresh_process(MLA_JAX_HOST_DEVICES="3").stdout.split()[0]) == 3
+    assert int(_devices_in_a_fresh_process(MLA_JAX_HOST_DEVICES="1").stdout.split()[0]) == 1
+    # a user's own device-count flag wins
+    mine = _devices_in_a_fresh_process(XLA_FLAGS="--xla_force_host_platform_device_count=2", MLA_JAX_HOST_DEVICES="5")
+    assert int(mine.stdout.split()[0]) == 2
+    bad = _devices_in_a_fresh_process(MLA_JAX_HOST_DEVICES="many")
+    assert bad.returncode != 0 and "MLA_JAX_HOST_DEVICES='many'" in bad.stderr

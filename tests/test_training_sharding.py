@@ -41,3 +41,19 @@ def test_fsdp_tensor_sharded_step_equals_single_device(tmp_path):
     np.testing.assert_allclose(float(m4["loss"]), float(m1["loss"]), rtol=1e-5)
     for a, b in zip(jax.tree.leaves(s1.params), jax.tree.leaves(s4.params)):
         np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.skipif(jax.device_count() != 4, reason="needs exactly the 4 fake CPU devices from conftest")
+def test_default_mesh_splits_the_batch_over_as_many_devices_as_divide_it():
+    import ml_collections
+
+    auto = ml_collections.ConfigDict({"data": -1, "fsdp": 1, "tensor": 1})
+    assert shard_lib.make_mesh(auto, 8).shape["data"] == 4
+    assert shard_lib.make_mesh(auto, 6).shape["data"] == 3
+    assert shard_lib.make_mesh(auto, 5).shape["data"] == 1
+    assert shard_lib.make_mesh(auto).shape["data"] == 4  # no batch given: every device
+    fsdp = ml_collections.ConfigDict({"data": -1, "fsdp": 2, "tensor": 1})
+    assert dict(shard_lib.make_mesh(fsdp, 2).shape) == {"data": 1, "fsdp": 2, "tensor": 1}
+    # an explicit data axis is kept: setup then names the batch it cannot split
+    explicit = ml_collections.ConfigDict({"data": 4, "fsdp": 1, "tensor": 1})
+    assert shard_lib.make_mesh(explicit, 6).shape["data"] == 4

@@ -37,7 +37,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from mla_jax.evaluation.rollout import Controller, EpisodeOutcome, PolicyBundle, mla_policy_controller
+from mla_jax.evaluation.rollout import Controller, EpisodeOutcome, PolicyBundle, call_keys, mla_policy_controller
 from mla_jax.sim import control
 from mla_jax.sim import tactile as tactile_lib
 from mla_jax.sim.env import RigEnv, SimState
@@ -92,10 +92,11 @@ class _CSteppedEnv:
             mj_data.ctrl[grip] = finger_targets[i]
 
 
-def run_mujoco_episode(stepper: _CSteppedEnv, controller: Controller, key: jax.Array, policy_key: jax.Array,
+def run_mujoco_episode(stepper: _CSteppedEnv, controller: Controller, key: jax.Array, env_key: jax.Array,
                        num_steps: int) -> tuple:
     """One episode with C physics. -> (success bool, progress float, length int, final SimState,
-    final ``MjData``); length counts control steps until the first success (num_steps if none)."""
+    final ``MjData``); length counts control steps until the first success (num_steps if none).
+    ``env_key`` is this environment's policy key; call c gets ``rollout.call_keys(env_key[None], c)``."""
     env, m = stepper.env, stepper.mj_model
     state = stepper.reset(key)
     mj_data = mjx.get_data(m, state.data)
@@ -108,8 +109,7 @@ def run_mujoco_episode(stepper: _CSteppedEnv, controller: Controller, key: jax.A
     k = controller.actions_per_call
     for t in range(num_steps):
         if t % k == 0:  # a policy call covers the next k control steps (its action chunk)
-            policy_key, sub = jax.random.split(policy_key)
-            chunk, carry = stepper.act(carry, state, stepper.observe(state), sub)
+            chunk, carry = stepper.act(carry, state, stepper.observe(state), call_keys(env_key[None], t // k))
         arm_t, finger_t = stepper.ik(state.data, chunk[:, t % k])
         stepper.write_targets(mj_data, arm_t, finger_t)
         forces = []
@@ -132,8 +132,8 @@ def run_mujoco_loop(env: RigEnv, controller_or_policy: Union[Controller, PolicyB
 
     controller_or_policy: a ``Controller`` (called with batch size 1), or a ``PolicyBundle``,
     wrapped with ``mla_policy_controller`` (``ddim_steps`` defaults to the config's).
-    Policy keys are split per step from ``policy_key`` for every episode, as in
-    ``rollout.run_python_loop``. Returns the same ``EpisodeOutcome`` (numpy fields, no frames).
+    Environment i's policy key is ``jax.random.split(policy_key, B)[i]``, as in the fused evaluator
+    and ``rollout.run_python_loop``. Returns the same ``EpisodeOutcome`` (numpy fields, no frames).
     """
     if isinstance(controller_or_policy, PolicyBundle):
         steps = ddim_steps or controller_or_policy.config.num_ddim_steps
@@ -150,8 +150,9 @@ def run_mujoco_loop(env: RigEnv, controller_or_policy: Union[Controller, PolicyB
     horizon = num_steps or env.episode_length
     stepper = _CSteppedEnv(env, controller)
     success, progress, length = [], [], []
+    env_keys = jax.random.split(policy_key, keys.shape[0])
     for i in range(keys.shape[0]):
-        ok, prog, first, _, _ = run_mujoco_episode(stepper, controller, keys[i], policy_key, horizon)
+        ok, prog, first, _, _ = run_mujoco_episode(stepper, controller, keys[i], env_keys[i], horizon)
         success.append(ok)
         progress.append(prog)
         length.append(first)

@@ -10,7 +10,8 @@ measured against, and a cross-check that both give the same outcomes
 (``mla_jax.evaluation.mujoco_loop`` is the other baseline, with MuJoCo C physics).
 
 A policy here is a ``Controller``: ``init(batch) -> carry`` and
-``act(carry, states, rig_obs, key) -> (actions, carry)`` with actions f32[B, k, A*7], the next
+``act(carry, states, rig_obs, keys) -> (actions, carry)`` (keys: one PRNG key per environment,
+u32[B, 2]) with actions f32[B, k, A*7], the next
 ``k = actions_per_call`` environment actions (f32[B, A*7] when k = 1). The harnesses call it
 once every k control steps and execute its k actions open loop in between (receding-horizon
 action chunks, as Diffusion Policy and pi0 execute them), rendering only when the policy is
@@ -45,7 +46,7 @@ import numpy as np
 from mla_jax.geometry import farthest_point_sample, gather_points
 from mla_jax.model.config import MLAConfig
 from mla_jax.model.policy import MLAPolicy, sample_actions
-from mla_jax.sim import control
+from mla_jax.sim import batching, control
 from mla_jax.sim.control import wrap_angle
 from mla_jax.sim.env import RigEnv, RigObservation, SimState
 from mla_jax.sim.experts.base import move_action
@@ -60,8 +61,9 @@ class Controller:
     """A batched closed-loop policy.
 
     init: ``batch_size -> carry`` (any pytree with leading axis B, or None);
-    act: ``(carry, states, rig_obs, key) -> (actions, carry)``, pure and jittable; actions are
-    f32[B, k, A*7] (or f32[B, A*7] when k = 1), executed over the next k control steps.
+    act: ``(carry, states, rig_obs, keys) -> (actions, carry)``, pure and jittable; ``keys`` are
+    u32[B, 2], one PRNG key per environment (the harnesses derive them with :func:`call_keys`);
+    actions are f32[B, k, A*7] (or f32[B, A*7] when k = 1), executed over the next k control steps.
     observes: whether ``act`` reads ``rig_obs`` (when False, it gets None).
     renders: whether it reads the camera fields of ``rig_obs`` (when False they are zeros and
       no ray is cast: ``RigEnv.observe(render=False)``).
@@ -166,8 +168,9 @@ def policy_actions(model: MLAPolicy, bundle: PolicyBundle, params, rig: RigObser
     """The policy's predicted chunks for a batch of rig observations: f32[B, H, A*7] in the
     environment's units (unnormalized with the bundle's action bounds).
 
-    tokens / mask: i32 / bool[B, max_text_len] instruction ids. ``params`` is passed apart from
-    the bundle so that callers can jit over it (the server) or close over it (the evaluator).
+    tokens / mask: i32 / bool[B, max_text_len] instruction ids; key: one PRNG key, or one per row.
+    ``params`` is passed apart from the bundle so that callers can jit over it (the server) or
+    close over it (the evaluator).
     """
     obs = rig_to_model_observation(rig, tokens, mask, bundle.config, bundle.state_bounds, bundle.inputs,
                                    bundle.privileged_state)
@@ -191,11 +194,11 @@ def mla_policy_controller(bundle: PolicyBundle, instruction: str, batch_size: Op
     tokens, mask = jnp.asarray(tokens, jnp.int32), jnp.asarray(mask, bool)
     model = MLAPolicy(cfg)
 
-    def act(carry, states: SimState, rig: RigObservation, key: jax.Array):
+    def act(carry, states: SimState, rig: RigObservation, keys: jax.Array):
         del states
         b = rig.image.shape[0]
         chunk = policy_actions(model, bundle, bundle.params, rig, jnp.broadcast_to(tokens, (b,) + tokens.shape[1:]),
-                               jnp.broadcast_to(mask, (b,) + mask.shape[1:]), key, num_steps)
+                               jnp.broadcast_to(mask, (b,) + mask.shape[1:]), keys, num_steps)
         return chunk[:, :k], carry
 
     renders = bool(set(bundle.used_inputs) & {"image", "point_cloud"})
@@ -254,13 +257,25 @@ def make_control_step(env: RigEnv, horizon: int, *, record: bool = False):
     return control_step
 
 
+def call_keys(env_keys: jax.Array, call: jax.Array) -> jax.Array:
+    """The policy keys of one call: u32[B, 2], environment b's from its own key and the call index,
+    so an environment's draws do not depend on the batch it runs in (or on the device)."""
+    return jax.vmap(jax.random.fold_in, (0, None))(env_keys, call)
+
+
 def make_fused_evaluation(env: RigEnv, controller: Controller, num_steps: Optional[int] = None, *,
-                          record: bool = False):
-    """A jitted ``(keys [B] PRNG keys, policy_key) -> EpisodeOutcome`` for B environments.
+                          record: bool = False, devices=None):
+    """A ``(keys [B] PRNG keys, policy_key) -> EpisodeOutcome`` for B environments, compiled once
+    per batch size.
 
     An outer scan over policy calls (one render + one ``act`` each) runs an inner scan over the
     call's k control steps; steps past the episode's horizon (when k does not divide it) leave
     the state unchanged. With ``record`` every control step is rendered for the videos.
+
+    The environments are split over ``devices`` (default: the host's CPU devices, see
+    :mod:`mla_jax.sim.batching`); ``policy_key`` is split into one key per environment first and
+    the controller gets per-environment keys (:func:`call_keys`), so the outcomes do not depend on
+    the number of devices.
     """
     horizon = num_steps or env.episode_length
     k = controller.actions_per_call
@@ -268,18 +283,16 @@ def make_fused_evaluation(env: RigEnv, controller: Controller, num_steps: Option
     control_step = make_control_step(env, horizon, record=record)
 
     def call(carry, i):
-        states, policy_carry, key = carry
-        key, sub = jax.random.split(key)
+        states, policy_carry, env_keys = carry
         rig = jax.vmap(lambda s: env.observe(s, render=controller.renders))(states) if controller.observes else None
-        chunk, policy_carry = controller.chunk(policy_carry, states, rig, sub)
+        chunk, policy_carry = controller.chunk(policy_carry, states, rig, call_keys(env_keys, i))
         steps = i * k + jnp.arange(k)
         states, outs = jax.lax.scan(control_step, states, (jnp.swapaxes(chunk, 0, 1), steps))
-        return (states, policy_carry, key), outs
+        return (states, policy_carry, env_keys), outs
 
-    @jax.jit
-    def run(keys: jax.Array, policy_key: jax.Array) -> EpisodeOutcome:
+    def episodes(keys: jax.Array, env_keys: jax.Array) -> EpisodeOutcome:
         states = jax.vmap(env.reset)(keys)
-        carry0 = (states, controller.init(keys.shape[0]), policy_key)
+        carry0 = (states, controller.init(keys.shape[0]), env_keys)
         (final, _, _), outs = jax.lax.scan(call, carry0, jnp.arange(calls))
         # [calls, k, B, ...] -> [B, horizon, ...]
         per_step = [jnp.swapaxes(x.reshape((calls * k,) + x.shape[2:])[:horizon], 0, 1) for x in outs]
@@ -294,6 +307,11 @@ def make_fused_evaluation(env: RigEnv, controller: Controller, num_steps: Option
             tactile=tactile,
         )
 
+    split = batching.shard_envs(episodes, 2, devices=devices)
+
+    def run(keys: jax.Array, policy_key: jax.Array) -> EpisodeOutcome:
+        return split(keys, jax.random.split(policy_key, keys.shape[0]))
+
     return run
 
 
@@ -303,9 +321,9 @@ def make_python_loop(env: RigEnv, controller: Controller, num_steps: Optional[in
 
     Each piece (reset, observe, policy, step) is jitted on its own, once, as a robot's control
     loop would call a policy: the policy every k = ``actions_per_call`` steps, its actions
-    executed one per step. Nothing is fused across steps or environments. Policy keys are
-    split per call as in the fused program, so a deterministic controller (a scripted expert)
-    gives identical outcomes; a sampling policy draws its noise per environment here.
+    executed one per step. Nothing is fused across steps or environments. Policy keys are the
+    fused program's (:func:`call_keys`), so a policy that draws its noise per row from its keys
+    (the MLA policy does) gives the same outcomes as there.
     """
     horizon = num_steps or env.episode_length
     k = controller.actions_per_call
@@ -316,16 +334,15 @@ def make_python_loop(env: RigEnv, controller: Controller, num_steps: Optional[in
     act = jax.jit(lambda c, s, o, key: controller.chunk(c, add_axis(s), o, key))
     step = jax.jit(env.step)
     success, progress = jax.jit(env.success), jax.jit(env.progress)
-    split = jax.jit(jax.random.split)
 
     def run(keys: jax.Array, policy_key: jax.Array) -> EpisodeOutcome:
         results = {"success": [], "progress": [], "length": []}
+        env_keys = jax.random.split(policy_key, keys.shape[0])
         for i in range(keys.shape[0]):
-            state, carry, key, first = reset(keys[i]), controller.init(1), policy_key, horizon
+            state, carry, first = reset(keys[i]), controller.init(1), horizon
             for t in range(horizon):
                 if t % k == 0:
-                    key, sub = split(key)
-                    chunk, carry = act(carry, state, observe(state), sub)
+                    chunk, carry = act(carry, state, observe(state), call_keys(env_keys[i:i + 1], t // k))
                 state = step(state, chunk[0, t % k])
                 if first == horizon and bool(success(state)):
                     first = t + 1

@@ -255,6 +255,30 @@ def ddpm_step(schedule: DiffusionSchedule, x_t: jax.Array, output: jax.Array, t:
     return mean + jnp.sqrt(var) * noise
 
 
+def rows_have_keys(rng: jax.Array) -> bool:
+    """Whether ``rng`` holds one PRNG key per batch row (u32[B, 2] or a typed key[B]) rather
+    than one key for the whole batch."""
+    typed = jax.dtypes.issubdtype(rng.dtype, jax.dtypes.prng_key)
+    return rng.ndim == (1 if typed else 2)
+
+
+def split_rng(rng: jax.Array, num: int) -> jax.Array:
+    """``num`` keys from ``rng`` ([num, ...]); per-row keys are split row by row ([num, B, ...])."""
+    if rows_have_keys(rng):
+        return jnp.swapaxes(jax.vmap(lambda k: jax.random.split(k, num))(rng), 0, 1)
+    return jax.random.split(rng, num)
+
+
+def gaussian(rng: jax.Array, shape: tuple, dtype=jnp.float32) -> jax.Array:
+    """Standard normal noise of ``shape`` [B, ...]; with per-row keys row b comes from key b alone,
+    so a row's noise does not depend on which other rows share the batch."""
+    if rows_have_keys(rng):
+        if rng.shape[0] != shape[0]:
+            raise ValueError(f"{rng.shape[0]} per-row keys for a batch of {shape[0]} rows")
+        return jax.vmap(lambda k: jax.random.normal(k, tuple(shape[1:]), dtype))(rng)
+    return jax.random.normal(rng, shape, dtype)
+
+
 def sample(denoise_fn: Callable[[jax.Array, jax.Array], jax.Array], schedule: DiffusionSchedule,
            x_T: jax.Array, num_steps: int, method: str = "ddim", rng: jax.Array | None = None,
            spacing: str = "leading", prediction_type: str = "epsilon", clip_sample: bool = False) -> jax.Array:
@@ -263,8 +287,8 @@ def sample(denoise_fn: Callable[[jax.Array, jax.Array], jax.Array], schedule: Di
     ``denoise_fn(x_t f32[B, ...], t i32[B]) -> f32[B, ...]`` (a prediction of kind
     ``prediction_type``) must be traceable. The loop is a ``lax.scan`` over the static timestep
     list; ``num_steps``, ``method``, ``spacing``, ``prediction_type`` and ``clip_sample`` are static.
-    DDPM needs ``rng`` (fresh noise per step); with ``num_steps < T`` it is the respaced ancestral
-    sampler (each step's posterior spans t -> next timestep).
+    DDPM needs ``rng`` (fresh noise per step; one key, or one per row); with ``num_steps < T`` it is
+    the respaced ancestral sampler (each step's posterior spans t -> next timestep).
     """
     if method not in SAMPLE_METHODS:
         raise ValueError(f"method must be one of {SAMPLE_METHODS}, got {method!r}")
@@ -274,7 +298,7 @@ def sample(denoise_fn: Callable[[jax.Array, jax.Array], jax.Array], schedule: Di
     ts = ddim_timesteps(schedule.num_train_steps, num_steps, spacing)
     ts_prev = _previous_timesteps(ts)
     batch = x_T.shape[0]
-    keys = jax.random.split(rng, num_steps) if rng is not None else jnp.zeros((num_steps, 2), jnp.uint32)
+    keys = split_rng(rng, num_steps) if rng is not None else jnp.zeros((num_steps, 2), jnp.uint32)
     kind = dict(prediction_type=prediction_type, clip_sample=clip_sample)
 
     def body(x, inputs):
@@ -283,7 +307,7 @@ def sample(denoise_fn: Callable[[jax.Array, jax.Array], jax.Array], schedule: Di
         if method == "ddim":
             x = ddim_step(schedule, x, output, t, t_prev, **kind)
         else:
-            x = ddpm_step(schedule, x, output, t, jax.random.normal(key, x.shape, x.dtype), t_prev, **kind)
+            x = ddpm_step(schedule, x, output, t, gaussian(key, x.shape, x.dtype), t_prev, **kind)
         return x, None
 
     x, _ = jax.lax.scan(body, x_T, (jnp.asarray(ts), jnp.asarray(ts_prev), keys))

@@ -454,8 +454,8 @@ class MLAPolicy(nn.Module):
 # ----------------------------------------------------------------------------------- sampling
 
 def _initial_noise(config: MLAConfig, rng: jax.Array, batch: int):
-    noise_rng, step_rng = jax.random.split(rng)
-    x_T = jax.random.normal(noise_rng, (batch, config.action_horizon, config.action_dim), jnp.float32)
+    noise_rng, step_rng = diffusion.split_rng(rng, 2)
+    x_T = diffusion.gaussian(noise_rng, (batch, config.action_horizon, config.action_dim), jnp.float32)
     return x_T, step_rng
 
 
@@ -499,7 +499,9 @@ def _sample_uncached(model, params, observation, rng, num_steps, method):
 def sample_actions(model: MLAPolicy, params, observation: Observation, rng: jax.Array, num_steps: int = 4,
                    method: str = "ddim") -> jax.Array:
     """Normalized actions f32[B, H, D]: the prefix is encoded once into the KV cache, then each of the
-    ``num_steps`` diffusion steps re-runs only ``[t][x x H]``. Initial noise comes from ``rng``."""
+    ``num_steps`` diffusion steps re-runs only ``[t][x x H]``. Initial noise comes from ``rng``: one
+    key for the batch, or one per row (u32[B, 2]), which makes each row's actions independent of
+    the rest of the batch (the evaluator splits environments over devices this way)."""
     _check_sampling_args(model, observation, num_steps, method)
     return _sample_cached(model, params, observation, rng, num_steps, method)
 

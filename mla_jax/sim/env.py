@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import mujoco
 from mujoco import mjx
 
-from mla_jax.sim import camera as camera_lib
+from mla_jax.sim import batching, camera as camera_lib
 from mla_jax.sim import control, tactile as tactile_lib
 from mla_jax.sim.scene import ARM_JOINTS, PhysicsSpec, SceneInfo, build_scene
 from mla_jax.sim.task_api import Task, TaskInit
@@ -263,8 +263,9 @@ def make_env(task: Task, **kwargs) -> RigEnv:
 PolicyFn = Callable[[SimState, Optional[RigObservation]], jax.Array]
 
 
-def make_rollout(env: RigEnv, policy_fn: PolicyFn, num_steps: int, *, observe: bool = True):
-    """A jitted ``keys -> (final_state, Trajectory)`` over a batch of environments.
+def make_rollout(env: RigEnv, policy_fn: PolicyFn, num_steps: int, *, observe: bool = True, devices=None):
+    """A compiled ``keys -> (final_state, Trajectory)`` over a batch of environments, split over
+    ``devices`` (default: the host's CPU devices; :mod:`mla_jax.sim.batching`).
 
     ``policy_fn(state, observation) -> f32[A*7]`` sees one environment (it is vmapped) and
     gets ``None`` as the observation when ``observe`` is False (physics-only rollouts skip
@@ -287,7 +288,6 @@ def make_rollout(env: RigEnv, policy_fn: PolicyFn, num_steps: int, *, observe: b
             nxt, action, succ, prog = jax.vmap(lambda s: one_step(s, None))(states)
         return nxt, (obs, action, succ, prog)
 
-    @jax.jit
     def run(keys):
         states = jax.vmap(env.reset)(keys)
         final, (obs, action, succ, prog) = jax.lax.scan(scan_body, states, None, length=num_steps)
@@ -300,7 +300,7 @@ def make_rollout(env: RigEnv, policy_fn: PolicyFn, num_steps: int, *, observe: b
         )
         return final, traj
 
-    return run
+    return batching.shard_envs(run, 1, devices=devices)
 
 
 def rollout(env: RigEnv, policy_fn: PolicyFn, keys: jax.Array, num_steps: int, *, observe: bool = True):

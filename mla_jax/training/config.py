@@ -138,7 +138,7 @@ def default_config(stage: str) -> ml_collections.ConfigDict:
     c.eval.execute_steps = 0  # 0: action_horizon // 2 (at least 1)
 
     c.mesh = ml_collections.ConfigDict()
-    c.mesh.data = -1  # -1: all devices left after fsdp and tensor
+    c.mesh.data = -1  # -1: all devices left after fsdp and tensor (as many as split the batch evenly)
     c.mesh.fsdp = 1
     c.mesh.tensor = 1
 

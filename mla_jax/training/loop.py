@@ -67,7 +67,7 @@ def setup(config: ml_collections.ConfigDict, policy: Optional[nn.Module] = None,
     """
     model = model_config(config)
     modules = build_modules(config, model, policy)
-    mesh = shard_lib.make_mesh(config.mesh)
+    mesh = shard_lib.make_mesh(config.mesh, int(config.batch_size))
     shards = mesh.shape["data"] * mesh.shape["fsdp"]
     if int(config.batch_size) % shards:
         raise ValueError(f"config.batch_size={config.batch_size} is not divisible by the mesh's "

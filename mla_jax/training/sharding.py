@@ -41,8 +41,13 @@ def maybe_initialize_distributed(dist) -> bool:
     return True
 
 
-def make_mesh(mesh_config) -> Mesh:
-    """('data', 'fsdp', 'tensor') mesh over all devices; ``data = -1`` takes what is left."""
+def make_mesh(mesh_config, batch_size: int | None = None) -> Mesh:
+    """('data', 'fsdp', 'tensor') mesh over the devices; ``data = -1`` takes what is left.
+
+    With ``data = -1`` and a ``batch_size`` in a single process, the data axis is the largest
+    that splits the batch evenly (a batch of 6 on 4 devices trains on 3), so the default mesh
+    never refuses a batch size; the devices left out are logged.
+    """
     fsdp, tensor = int(mesh_config.fsdp), int(mesh_config.tensor)
     n = jax.device_count()
     data = int(mesh_config.data)
@@ -50,6 +55,11 @@ def make_mesh(mesh_config) -> Mesh:
         if n % (fsdp * tensor):
             raise ValueError(f"config.mesh: fsdp*tensor={fsdp * tensor} does not divide {n} devices")
         data = n // (fsdp * tensor)
+        if batch_size and jax.process_count() == 1:
+            fitting = max(d for d in range(1, data + 1) if batch_size % (d * fsdp) == 0)
+            if fitting < data:
+                log.info("config.mesh.data=-1: batch %d splits over %d of %d data shards", batch_size, fitting, data)
+            data = fitting
     return model_sharding.make_mesh(data=data, fsdp=fsdp, tensor=tensor)
 
 

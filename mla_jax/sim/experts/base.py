@@ -26,7 +26,7 @@ import flax.struct
 import jax
 import jax.numpy as jnp
 
-from mla_jax.sim import control
+from mla_jax.sim import batching, control
 from mla_jax.sim.env import RigEnv, RigObservation, SimState
 from mla_jax.sim.scene import ArmInfo
 
@@ -121,8 +121,9 @@ class ExpertTrajectory:
 
 
 def make_expert_rollout(env: RigEnv, expert: Expert, num_steps: int, *, observe: bool = True,
-                        render: bool = True):
-    """A jitted ``keys f32[B] -> (final SimState, ExpertTrajectory)`` running the expert.
+                        render: bool = True, devices=None):
+    """A compiled ``keys f32[B] -> (final SimState, ExpertTrajectory)`` running the expert, the
+    environments split over ``devices`` (default: the host's CPU devices; :mod:`mla_jax.sim.batching`).
 
     Observations (if ``observe``) are taken before each step, so ``observation[t]`` is
     what the robot saw when ``action[t]`` was applied and ``phase[t]`` the phase that chose it.
@@ -144,7 +145,6 @@ def make_expert_rollout(env: RigEnv, expert: Expert, num_steps: int, *, observe:
         out = (obs, action, es.phase, env.success(nxt), env.progress(nxt), nxt.info, nxt.tactile)
         return (nxt, es_next), out
 
-    @jax.jit
     def run(keys):
         sims = jax.vmap(env.reset)(keys)
         ess = jax.vmap(lambda _: initial_expert_state())(keys)
@@ -163,7 +163,7 @@ def make_expert_rollout(env: RigEnv, expert: Expert, num_steps: int, *, observe:
             tactile=swap(tac),
         )
 
-    return run
+    return batching.shard_envs(run, 1, devices=devices)
 
 
 def episode_cut(phase, success, done_phase: int) -> tuple[int, bool]:
