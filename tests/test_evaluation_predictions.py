@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 import evaluate
+from mla_jax.evaluation import figures as F
 from mla_jax.evaluation import predictions as P
 from mla_jax.training.config import model_config
 from test_training import tiny_config
@@ -44,21 +45,21 @@ def test_figures_exist_have_the_layout_and_are_not_blank(post_run):
     assert [(s["task"], s["index"]) for s in samples] == [("push", i) for i in range(NUM_SAMPLES)]
     arrays = result["arrays"]["push"]
     batch = arrays["batch"]
-    s = P.panel_size(28)
+    s = F.panel_size(28)
     for i, sample in enumerate(samples):
         path = out / f"push_{i}.png"
         assert sample["png"] == path.name and path.exists()
         img = iio.imread(path)
-        assert img.shape == P.figure_shape(28) + (3,) and img.dtype == np.uint8
+        assert img.shape == F.figure_shape(28) + (3,) and img.dtype == np.uint8
         assert img.std() > 10 and len(np.unique(img.reshape(-1, 3), axis=0)) > 20
         # the first panel is the current image, upscaled
-        top, left = P.PAD + P.TITLE_H, P.PAD
+        top, left = F.PAD + F.TITLE_H, F.PAD
         current = img[top:top + s, left:left + s].astype(int)
         want = np.repeat(np.repeat(np.round(batch.observation.image[i] * 255), s // 28, 0), s // 28, 1)
         np.testing.assert_allclose(current, want, atol=1)
         # the true cloud's camera view has points drawn in it
-        top2 = top + s + P.PAD + P.TITLE_H
-        cloud = img[top2:top2 + s, left + s + P.PAD:left + 2 * s + P.PAD]
+        top2 = top + s + F.PAD + F.TITLE_H
+        cloud = img[top2:top2 + s, left + s + F.PAD:left + 2 * s + F.PAD]
         assert (cloud != 255).any(axis=-1).sum() > 50
 
 

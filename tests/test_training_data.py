@@ -81,3 +81,21 @@ def test_rig_preset_tokenizer_is_word_level_and_fits_its_text_slots(tmp_path):
     c.data.tokenizer = "no_such_tokenizer"
     with pytest.raises(ConfigError, match="config.data.tokenizer='no_such_tokenizer'"):
         text_tokenizer(c, model)
+
+
+def test_default_demo_dirs_follow_the_tasks_and_arms(tmp_path):
+    from mla_jax.training.config import default_config
+    from mla_jax.training.data import demo_dirs
+
+    c = default_config("sft")
+    c.data.demos_dir = str(tmp_path)
+    c.model.num_arms = 2
+    assert demo_dirs(c) == [("bimanual_lift", tmp_path / "mla_rig_bimanual_lift" / "1.0.0")]
+    c.model.num_arms = 1
+    assert [t for t, _ in demo_dirs(c)] == ["press_stamp", "lift_fragile", "wipe_board", "place_dish_rack"]
+    c.data.demo_tasks = "press_stamp,stack_cups"
+    with pytest.raises(ValueError, match=r"unknown rig tasks \['stack_cups'\]"):
+        demo_dirs(c)
+    c.data.demo_tasks = "bimanual_lift"
+    with pytest.raises(ValueError, match="num_arms=1"):
+        demo_dirs(c)

@@ -120,7 +120,8 @@ def _stats_to_json(stats) -> Optional[dict]:
     return {name: s.to_json() if hasattr(s, "to_json") else s for name, s in stats.items()}
 
 
-def _stats_from_json(blob):
+def stats_from_json(blob):
+    """{dataset name: DatasetStatistics} from a checkpoint meta's ``dataset_statistics`` (None stays None)."""
     if blob is None:
         return None
     from mla_jax.data.normalization import DatasetStatistics
@@ -247,7 +248,7 @@ class Checkpointer:
             return
         (self.workdir / "config.json").write_text(json.dumps(
             {"train": meta["train_config"], "model": meta["model_config"]}, indent=1))
-        stats = _stats_from_json(meta.get("dataset_statistics"))
+        stats = stats_from_json(meta.get("dataset_statistics"))
         if stats is not None:
             from mla_jax.data.normalization import save_stats
 
@@ -368,7 +369,7 @@ def load_policy_checkpoint(path, *, ema: bool = True) -> PolicyCheckpoint:
     weights, meta, _, use_ema = read_weights(path, ema=ema)
     train_config = meta.get("train_config") or {}
     inputs = train_config.get("inputs")
-    statistics = _stats_from_json(meta.get("dataset_statistics"))
+    statistics = stats_from_json(meta.get("dataset_statistics"))
     return PolicyCheckpoint(
         config=MLAConfig.from_dict(meta["model_config"]),
         params={"params": weights["policy"]},

@@ -79,13 +79,11 @@ class BatchSource:
         return next(self._it)
 
 
-def default_demos(config, *, progress: bool = True) -> list[str]:
-    """The rig's demonstration datasets under ``config.data.demos_dir``, made first if missing.
-
-    Returns the TFDS version dirs ``<demos_dir>/mla_rig_<task>/1.0.0``, one per task
-    (``config.data.demo_tasks``, default every rig task with ``config.model.num_arms`` arms).
-    """
-    from mla_jax.sim import make_demos, rlds_writer
+def demo_dirs(config) -> list[tuple[str, pathlib.Path]]:
+    """``(task, TFDS version dir)`` of the rig's default demonstrations: ``config.data.demo_tasks``
+    (default every rig task with ``config.model.num_arms`` arms) under ``config.data.demos_dir``,
+    whether or not they exist yet."""
+    from mla_jax.sim import rlds_writer
     from mla_jax.sim.tasks import TASK_NAMES, get_task
 
     root = pathlib.Path(config.data.demos_dir).expanduser()
@@ -98,9 +96,17 @@ def default_demos(config, *, progress: bool = True) -> list[str]:
     wrong = [t for t in tasks if get_task(t).num_arms != arms]
     if wrong:
         raise ValueError(f"config.data.demo_tasks: {wrong} do not have config.model.num_arms={arms} arms")
+    return [(t, root / rlds_writer.dataset_name(t) / rlds_writer.DATASET_VERSION) for t in tasks]
+
+
+def default_demos(config, *, progress: bool = True) -> list[str]:
+    """The rig's demonstration datasets of :func:`demo_dirs`, made first if missing (as TFDS
+    version dirs ``<demos_dir>/mla_rig_<task>/1.0.0``)."""
+    from mla_jax.sim import make_demos
+
+    root = pathlib.Path(config.data.demos_dir).expanduser()
     dirs = []
-    for task in tasks:
-        path = root / rlds_writer.dataset_name(task) / rlds_writer.DATASET_VERSION
+    for task, path in demo_dirs(config):
         if not (path / "dataset_info.json").exists():
             log.info("no demonstrations of %r under %s: generating %d episodes", task, root,
                      int(config.data.demo_episodes))
