@@ -129,6 +129,7 @@ def controller_for(args, task, env, batch: int) -> tuple[rollout.Controller, str
 
 
 def evaluate_task(args, name: str, out_dir: pathlib.Path) -> tuple[report_lib.TaskResult, dict]:
+    from mla_jax.sim import batching
     from mla_jax.sim.env import make_env
     from mla_jax.sim.tasks import get_task
 
@@ -163,6 +164,7 @@ def evaluate_task(args, name: str, out_dir: pathlib.Path) -> tuple[report_lib.Ta
         "batch": batch,
         "control_steps": horizon,
         "execution": execution,
+        "env_devices": min(len(batching.env_devices()), batch),  # environments split over (sim.batching)
     }
     if args.baseline:
         loop = rollout.make_python_loop(env, controller, horizon)
@@ -205,7 +207,8 @@ def main(argv=None) -> int:
     path = report_lib.write_report(out_dir / "report.json", results, meta)
     print(report_lib.format_table(results))
     for name, s in speeds.items():
-        line = f"{name}: {s['episodes_per_s']:.2f} episodes/s fused (B={s['batch']}, {s['execution']} execution)"
+        line = (f"{name}: {s['episodes_per_s']:.2f} episodes/s fused (B={s['batch']} over {s['env_devices']} device(s), "
+                f"{s['execution']} execution)")
         if s["rate_includes_compile"]:
             line += " (one batch only: includes compilation)"
         if "fused_over_loop" in s:
