@@ -164,7 +164,7 @@ def evaluate_task(args, name: str, out_dir: pathlib.Path) -> tuple[report_lib.Ta
         "batch": batch,
         "control_steps": horizon,
         "execution": execution,
-        "env_devices": min(len(batching.env_devices()), batch),  # environments split over (sim.batching)
+        "env_devices": batching.devices_used(batch, batching.env_devices()),  # environments split over
     }
     if args.baseline:
         loop = rollout.make_python_loop(env, controller, horizon)

@@ -11,6 +11,8 @@ while programs that do not shard still use every core through the shared intra-o
 ``MLA_JAX_HOST_DEVICES=N`` sets the count (``1`` turns the split off); the default is the core
 count, at most ``MAX_HOST_DEVICES``. Accelerator backends are unaffected.
 """
+from __future__ import annotations
+
 import os
 import sys
 
@@ -20,16 +22,25 @@ HOST_DEVICES_ENV = "MLA_JAX_HOST_DEVICES"
 MAX_HOST_DEVICES = 8
 
 
+def positive_int_env(name: str, hint: str = "") -> int | None:
+    """The positive integer in environment variable ``name``, None when unset or empty; a value
+    that is not one raises ValueError naming the variable (``hint`` is appended)."""
+    value = os.environ.get(name, "")
+    if not value:
+        return None
+    try:
+        n = int(value)
+    except ValueError:
+        raise ValueError(f"{name}={value!r} is not an integer{hint}") from None
+    if n < 1:
+        raise ValueError(f"{name}={value!r} must be >= 1{hint}")
+    return n
+
+
 def host_device_count() -> int:
     """The number of CPU devices to expose: ``MLA_JAX_HOST_DEVICES`` or the core count (capped)."""
-    value = os.environ.get(HOST_DEVICES_ENV, "")
-    if value:
-        try:
-            n = int(value)
-        except ValueError:
-            raise ValueError(f"{HOST_DEVICES_ENV}={value!r} is not an integer (1 turns the split off)") from None
-        if n < 1:
-            raise ValueError(f"{HOST_DEVICES_ENV}={value!r} must be >= 1")
+    n = positive_int_env(HOST_DEVICES_ENV, " (1 turns the split off)")
+    if n is not None:
         return n
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     return max(1, min(cores, MAX_HOST_DEVICES))

@@ -257,6 +257,7 @@ def make_control_step(env: RigEnv, horizon: int, *, record: bool = False):
     return control_step
 
 
+@jax.jit  # the one-environment loops call it once per policy call: one dispatch, not a vmap traced anew
 def call_keys(env_keys: jax.Array, call: jax.Array) -> jax.Array:
     """The policy keys of one call: u32[B, 2], environment b's from its own key and the call index,
     so an environment's draws do not depend on the batch it runs in (or on the device)."""

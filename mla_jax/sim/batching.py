@@ -17,13 +17,14 @@ single call gets more than 128 per device.
 from __future__ import annotations
 
 import math
-import os
 from typing import Callable, Optional, Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, PartitionSpec
+
+from mla_jax._xla_env import positive_int_env
 
 ENV_AXIS = "envs"
 ENV_DEVICES_ENV = "MLA_JAX_ENV_DEVICES"
@@ -33,18 +34,19 @@ MAX_ENVS_PER_DEVICE = 128
 def env_devices(limit: Optional[int] = None) -> list:
     """The local devices environment batches are split over: all of the default backend's,
     at most ``limit`` (default ``MLA_JAX_ENV_DEVICES``, else no cap)."""
-    if limit is None and os.environ.get(ENV_DEVICES_ENV):
-        value = os.environ[ENV_DEVICES_ENV]
-        try:
-            limit = int(value)
-        except ValueError:
-            raise ValueError(f"{ENV_DEVICES_ENV}={value!r} is not an integer") from None
+    if limit is None:
+        limit = positive_int_env(ENV_DEVICES_ENV)
     devices = jax.local_devices()
     if limit is not None:
         if limit < 1:
             raise ValueError(f"env device limit must be >= 1, got {limit}")
         devices = devices[:limit]
     return devices
+
+
+def devices_used(rows: int, devices: Sequence) -> int:
+    """How many of ``devices`` a batch of ``rows`` environments is split over."""
+    return max(1, min(len(devices), rows))
 
 
 def _rows(tree) -> int:
@@ -105,11 +107,11 @@ def shard_envs(fn: Callable, num_batched: int = 1, *, devices: Optional[Sequence
             raise TypeError(f"expected at least {num_batched} batched argument(s), got {len(args)}")
         batched, shared = args[:num_batched], args[num_batched:]
         rows = _rows(batched)
-        n = max(1, min(len(devices), rows))
+        n = devices_used(rows, devices)
         calls = math.ceil(rows / (n * max_per_device))
-        per_call = n * math.ceil(rows / (calls * n))  # equal calls, each a multiple of n
-        if calls == 1 and per_call == rows and n == 1:
+        if calls == 1 and n == 1:
             return plain(*args)
+        per_call = n * math.ceil(rows / (calls * n))  # equal calls, each a multiple of n
         outs = []
         for lo in range(0, rows, per_call):
             part = jax.tree_util.tree_map(lambda x: x[lo:lo + per_call], batched)
