@@ -6,7 +6,10 @@ DIR is a rig dataset's TFDS version dir (``<demos>/mla_rig_<task>/1.0.0``). The 
 ``scripts/ladder.sh``'s for the rung (x0 target, trailing timesteps, EMA, lr 1e-3); extra
 ``key=value`` arguments override dotted config fields (``model.max_text_len=56
 data.tokenizer=bytes`` gives the rig preset's former byte-level text slots). Prints the median
-time of ``next(batches)`` alone and of the jitted step alone (blocked until done), over
+time of ``next(batches)`` alone (early in the first epoch, so it includes processing samples that
+the in-memory sample cache serves later: an upper bound; after the first epoch the privileged
+rung's batches of 64 came at 2.9 ms)
+and of the jitted step alone (blocked until done), over
 ``--steps`` calls after one compiling call.
 """
 import argparse
@@ -69,7 +72,7 @@ def main():
     state = jax.jit(lambda q: create_state(q, built.tx, 0, uses_ema(c)), out_shardings=built.state_shardings)(built.params)
     source = make_source(c, built.model, batch_size=args.batch)
     step_fn = jit_train_step(built.modules, built.tx, built.state_shardings, shard_lib.batch_sharding(built.mesh))
-    batches = [next(source) for _ in range(4)]  # the first fill the sample cache
+    batches = [next(source) for _ in range(4)]  # the step's inputs; the sample cache is still filling
     data_s = []
     for _ in range(args.steps):
         t = time.perf_counter()
@@ -89,7 +92,7 @@ def main():
             step_s.append(time.perf_counter() - t)
     print(json.dumps({"rung": args.rung, "batch": args.batch, "overrides": args.overrides,
                       "prefix_tokens": built.model.prefix_len, "compile_and_first_step_s": round(compile_s, 1),
-                      "data_ms_median": round(1e3 * statistics.median(data_s), 1),
+                      "data_ms_median_first_epoch": round(1e3 * statistics.median(data_s), 1),
                       "step_ms_median": round(1e3 * statistics.median(step_s), 1),
                       "step_ms_min": round(1e3 * min(step_s), 1)}))
 
