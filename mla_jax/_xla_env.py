@@ -1,4 +1,4 @@
-"""XLA flags MLA-JAX needs, applied before jax is first imported.
+"""XLA flags MLA-JAX needs, applied before jax starts its backends.
 
 MJX kinematics of deep chains (a 7-DoF arm plus gripper) slows down by orders of
 magnitude on CPU with jax >= 0.7 unless XLA's CPU fusion emitters are off
@@ -46,15 +46,33 @@ def host_device_count() -> int:
     return max(1, min(cores, MAX_HOST_DEVICES))
 
 
+def _jax_backends_started() -> bool:
+    """Whether XLA_FLAGS can no longer take effect: jax has started a backend (importing jax
+    alone does not; XLA reads the flags when the first backend starts)."""
+    if "jax" not in sys.modules:
+        return False
+    try:
+        from jax._src import xla_bridge
+        return bool(xla_bridge.backends_are_initialized())
+    except (ImportError, AttributeError):  # a jax without the query: assume the worst
+        return True
+
+
 def apply_xla_flags() -> None:
-    """Adds CPU_FLAGS and the host device count to XLA_FLAGS unless jax is already imported or
-    the user set them.
+    """Adds CPU_FLAGS and the host device count to XLA_FLAGS unless jax's backends have already
+    started (then the flags could not take effect, and a warning says so) or the user set them.
 
     Also quiets TensorFlow's C++ logging (the data pipeline only reads records with it) to
     warnings and errors, unless TF_CPP_MIN_LOG_LEVEL is set.
     """
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
-    if "jax" in sys.modules:
+    if _jax_backends_started():
+        if CPU_FLAGS[0].split("=")[0] not in os.environ.get("XLA_FLAGS", ""):
+            import warnings
+            warnings.warn("mla_jax was imported after jax had started its backends, so its XLA flags "
+                          f"({' '.join(CPU_FLAGS)}, {HOST_DEVICES_FLAG}) are not in effect: MJX on CPU "
+                          "compiles and runs far slower. Import mla_jax before running any jax code, "
+                          "or set XLA_FLAGS yourself.", RuntimeWarning, stacklevel=3)
         return
     flags = os.environ.get("XLA_FLAGS", "")
     for flag in CPU_FLAGS:

@@ -30,7 +30,11 @@ OUT=${OUT:-runs/ladder/${RUNG}_${TASK}}
 
 data="$DEMOS/mla_rig_$TASK/1.0.0"
 if [ ! -f "$data/dataset_info.json" ]; then
-  python -m mla_jax.sim.make_demos --task "$TASK" --episodes "$EPISODES" --out "$DEMOS"
+  # ACTION_NOISE="METRES RADIANS": the expert executes noisy actions and its clean ones are
+  # recorded (recovery demonstrations, DART; experts.ActionNoise)
+  # shellcheck disable=SC2086
+  python -m mla_jax.sim.make_demos --task "$TASK" --episodes "$EPISODES" --out "$DEMOS" \
+    --action-noise ${ACTION_NOISE:-0 0}
 fi
 
 common=(--config.workdir="$OUT/train" --config.steps="$STEPS" --config.batch_size="$BATCH"
@@ -65,8 +69,13 @@ case "$RUNG" in
     # One device: on a 2-core CPU the rig preset's step at batch 32 took 363-411 ms on one device
     # against 403-453 ms split over the two host devices (bench/bench_rung_step.py), where the
     # tiny preset's gains 1.65x from the split (71 vs 43 ms at batch 64).
+    # Augmentation (training.augment): a random image shift of up to IMAGE_SHIFT pixels and point
+    # jitter of POINT_JITTER metres, so the policy cannot key on the exact pixels and points of
+    # its demonstrations (0 turns either off).
     rung=(--config.model.preset="${PRESET:-rig}" --config.model.num_arms="$arms"
-          --config.loss.contrastive_weight="${CONTRAST:-0.1}" --config.mesh.data="${MESH_DATA:-1}") ;;
+          --config.loss.contrastive_weight="${CONTRAST:-0.1}" --config.mesh.data="${MESH_DATA:-1}"
+          --config.augment.image_shift="${IMAGE_SHIFT:-4}" --config.augment.point_jitter="${POINT_JITTER:-0.001}"
+          --config.augment.state_noise="${STATE_NOISE:-0.0}") ;;
   *) echo "unknown RUNG=$RUNG (privileged | full)" >&2; exit 2 ;;
 esac
 

@@ -157,3 +157,36 @@ def test_expert_success_rate_over_100_episodes(name):
     rate = float(np.mean(succ))
     print(f"{name}: expert success {rate:.2%} over {len(succ)} episodes")
     assert rate >= 0.9
+
+
+def test_action_noise_has_its_scale_and_spares_the_gripper():
+    noise = experts.ActionNoise(pos=0.004, rot=0.02)
+    draws = jax.vmap(lambda k: noise.sample(k, 2))(jax.random.split(jax.random.PRNGKey(0), 4000))
+    np.testing.assert_allclose(np.std(np.asarray(draws), axis=0)[[0, 1, 2, 7]], 0.004, rtol=0.05)
+    np.testing.assert_allclose(np.std(np.asarray(draws), axis=0)[[3, 4, 5, 12]], 0.02, rtol=0.05)
+    assert float(jnp.abs(draws[:, [6, 13]]).max()) == 0.0  # never the gripper
+    with pytest.raises(ValueError, match="pos >= 0"):
+        experts.ActionNoise(pos=-1.0)
+
+
+@pytest.mark.slow  # three expert-rollout compiles (~2 min each on 2 cores)
+def test_noisy_expert_rollouts_record_clean_actions_and_draw_noise_per_episode():
+    noise = experts.ActionNoise(pos=0.004, rot=0.02)
+    env = env_lib.make_env(get_task("lift_fragile"))
+    expert = experts.make_expert(env)
+    steps = 6
+    clean = experts.make_expert_rollout(env, expert, steps, observe=False)
+    noisy = experts.make_expert_rollout(env, expert, steps, observe=False, action_noise=noise)
+    keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(2))
+    final_c, traj_c = clean(keys)
+    final_n, traj_n = noisy(keys)
+    # the first action is the expert's own at the same reset state: recorded clean
+    np.testing.assert_allclose(np.asarray(traj_n.action[:, 0]), np.asarray(traj_c.action[:, 0]), atol=1e-6)
+    # what ran was perturbed: the hands end elsewhere, and the expert's later actions react to it
+    moved = np.linalg.norm(np.asarray(final_n.data.qpos - final_c.data.qpos), axis=-1)
+    assert (moved > 1e-4).all()
+    assert not np.allclose(np.asarray(traj_n.action[:, 1:]), np.asarray(traj_c.action[:, 1:]), atol=1e-6)
+    # an episode's noise is drawn from its own reset key: the same whatever its batch-mates
+    other = jax.vmap(jax.random.PRNGKey)(jnp.array([0, 7]))
+    final_o, traj_o = noisy(other)
+    np.testing.assert_allclose(np.asarray(traj_o.action[0]), np.asarray(traj_n.action[0]), atol=1e-6)

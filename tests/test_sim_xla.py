@@ -49,10 +49,10 @@ def test_deep_chain_forward_is_fast():
     np.testing.assert_allclose(np.asarray(fwd(d).xpos), dc.xpos, atol=1e-5)
 
 
-def _devices_in_a_fresh_process(**env_vars) -> subprocess.CompletedProcess:
+def _devices_in_a_fresh_process(code: str = "import mla_jax, jax, os; print(jax.device_count(), os.environ['XLA_FLAGS'])",
+                                **env_vars) -> subprocess.CompletedProcess:
     env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "MLA_JAX_HOST_DEVICES")}
     env.update(env_vars, JAX_PLATFORMS="cpu")
-    code = "import mla_jax, jax, os; print(jax.device_count(), os.environ['XLA_FLAGS'])"
     return subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
 
 
@@ -70,3 +70,16 @@ def test_host_cores_become_devices_unless_turned_off():
     assert int(mine.stdout.split()[0]) == 2
     bad = _devices_in_a_fresh_process(MLA_JAX_HOST_DEVICES="many")
     assert bad.returncode != 0 and "MLA_JAX_HOST_DEVICES='many'" in bad.stderr
+
+
+def test_flags_apply_when_jax_is_imported_first_and_warn_once_its_backend_runs():
+    # importing jax starts no backend: the flags still take effect
+    first = _devices_in_a_fresh_process("import jax, os, mla_jax; print(jax.device_count(), os.environ['XLA_FLAGS'])",
+                                        MLA_JAX_HOST_DEVICES="2")
+    assert first.returncode == 0, first.stderr
+    assert first.stdout.split()[0] == "2" and "--xla_cpu_use_fusion_emitters=false" in first.stdout
+    # a backend already running cannot take them: the user is told, not left with a slow MJX
+    late = _devices_in_a_fresh_process("import jax; jax.numpy.zeros(1); import mla_jax; print(jax.device_count())",
+                                       MLA_JAX_HOST_DEVICES="2")
+    assert late.returncode == 0, late.stderr
+    assert late.stdout.split()[0] == "1" and "imported after jax had started its backends" in late.stderr

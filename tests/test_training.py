@@ -199,3 +199,15 @@ def test_non_finite_loss_stops_with_a_clear_message(tmp_path):
                                                      "optimizer.schedule": "constant"})
     with pytest.raises(NonFiniteLossError, match="non-finite loss at step"):
         run(c)
+
+
+def test_augmentation_reaches_the_train_step_and_changes_only_the_inputs(tmp_path):
+    plain = run(tiny_config("sft", tmp_path / "plain"))
+    aug = run(tiny_config("sft", tmp_path / "aug", **{"augment.image_shift": 3, "augment.point_jitter": 0.01,
+                                                        "augment.state_noise": 0.1}))
+    assert all(np.isfinite(aug["history"]))
+    # same data, same noise draws: only the perturbed inputs can make the losses differ
+    assert not np.allclose(plain["history"], aug["history"], rtol=1e-6)
+    again = run(tiny_config("sft", tmp_path / "aug2", **{"augment.image_shift": 3, "augment.point_jitter": 0.01,
+                                                          "augment.state_noise": 0.1}))
+    np.testing.assert_allclose(again["history"], aug["history"], rtol=1e-6)  # drawn from the step's rng

@@ -67,8 +67,12 @@ def split_episodes(traj, done_phase: int, seeds: np.ndarray, task, *, wrist: boo
 
 def generate_demos(task_name: str, num_episodes: int, out_dir, *, batch_size: int = 16, seed: int = 0,
                    max_attempts: Optional[int] = None, overwrite: bool = False, progress: bool = True,
-                   num_points: int = 1024) -> dict:
+                   num_points: int = 1024, action_noise: tuple[float, float] = (0.0, 0.0)) -> dict:
     """Rolls the expert until ``num_episodes`` successes (or ``max_attempts`` episodes) and writes them.
+
+    ``action_noise``: (metres, radians) of Gaussian noise on the actions the expert executes while
+    its clean actions are recorded (``experts.ActionNoise``; recovery demonstrations), kept in the
+    dataset's metadata as ``action_noise``.
 
     Returns a summary dict (``path``, ``num_episodes``, ``num_attempted``, ``num_failed``,
     ``success_rate``, ``seconds``). Raises ``RuntimeError`` if no episode succeeds.
@@ -86,7 +90,8 @@ def generate_demos(task_name: str, num_episodes: int, out_dir, *, batch_size: in
     task = get_task(task_name)
     env = env_lib.make_env(task, num_points=num_points)
     expert = experts.make_expert(env)
-    run = experts.make_expert_rollout(env, expert, task.episode_length, observe=True)
+    noise = experts.ActionNoise(*action_noise)
+    run = experts.make_expert_rollout(env, expert, task.episode_length, observe=True, action_noise=noise)
     wrist = bool(getattr(task, "wrist_camera", False))
     cam = env.scene.main_camera
     counts = {"attempted": 0, "failed": 0, "kept": 0}
@@ -134,6 +139,7 @@ def generate_demos(task_name: str, num_episodes: int, out_dir, *, batch_size: in
         physics_timestep=env.scene.physics.timestep,
         camera=cam.name,
         run_seed=seed,
+        action_noise={"pos": noise.pos, "rot": noise.rot},
         seed_stride=SEED_STRIDE,
     )
     summary = {
@@ -162,6 +168,9 @@ def main(argv=None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--max-attempts", type=int, default=None, help="stop after this many episodes (default 2N + 2B)")
     parser.add_argument("--num-points", type=int, default=1024)
+    parser.add_argument("--action-noise", type=float, nargs=2, default=(0.0, 0.0), metavar=("METRES", "RADIANS"),
+                        help="Gaussian noise on the executed actions, position per axis and rotation per angle; "
+                             "the clean expert actions are recorded (recovery demonstrations, DART)")
     parser.add_argument("--overwrite", action="store_true")
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
@@ -171,6 +180,7 @@ def main(argv=None) -> int:
     summary = generate_demos(
         args.task, args.episodes, args.out, batch_size=args.batch, seed=args.seed, max_attempts=args.max_attempts,
         overwrite=args.overwrite, progress=not args.no_progress, num_points=args.num_points,
+        action_noise=tuple(args.action_noise),
     )
     print(
         f"wrote {summary['num_episodes']} episodes to {summary['path']} "

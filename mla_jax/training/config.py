@@ -15,6 +15,7 @@ from __future__ import annotations
 import ml_collections
 
 from mla_jax.errors import ConfigError
+from mla_jax.training.augment import AugmentConfig
 
 from mla_jax.model.config import MLAConfig, mla_config
 
@@ -82,6 +83,14 @@ def default_config(stage: str) -> ml_collections.ConfigDict:
     c.loss.future_tactile_weight = future
     c.loss.pc_num_groups = 0  # 0: num_points // 16 (Point-MAE patches of the target cloud)
     c.loss.pc_group_size = 16
+
+    # Observation augmentation in the train step (training.augment): a random image shift of up to
+    # image_shift pixels (intrinsics moved along), Gaussian point jitter (metres) and state noise
+    # (normalized units). Off by default; scripts/ladder.sh's full rung sets them.
+    c.augment = ml_collections.ConfigDict()
+    c.augment.image_shift = 0
+    c.augment.point_jitter = 0.0
+    c.augment.state_noise = 0.0
 
     c.heads = ml_collections.ConfigDict()
     c.heads.out_dim = 256
@@ -183,6 +192,7 @@ def validate(config: ml_collections.ConfigDict) -> None:
         raise ConfigError(f"config.optimizer.schedule={config.optimizer.schedule!r}")
     if not 0.0 <= float(config.optimizer.get("ema_decay", 0.0)) < 1.0:
         raise ConfigError(f"config.optimizer.ema_decay={config.optimizer.ema_decay!r} must be in [0, 1) (0: no average)")
+    AugmentConfig.from_config(config)  # raises ConfigError naming the bad config.augment key
     if config.steps < 1 or config.batch_size < 1:
         raise ConfigError(f"config.steps ({config.steps}) and config.batch_size ({config.batch_size}) must be >= 1")
     if config.data.action_source not in ("", "recorded", "keyframe"):

@@ -35,7 +35,9 @@ from mla_jax.model.config import MLAConfig
 from mla_jax.model.decoders import FutureDecoders
 from mla_jax.model.diffusion import DiffusionSchedule, make_schedule
 from mla_jax.model.heads import ContrastiveHeads
+from mla_jax.training.augment import AugmentConfig, augment_observation
 from mla_jax.types import TACTILE_DIM_PER_ARM, Batch, Observation
+
 
 @dataclasses.dataclass(frozen=True)
 class TrainModules:
@@ -53,6 +55,10 @@ class TrainModules:
     @property
     def uses_future(self) -> bool:
         return self.decoders is not None
+
+    @property
+    def augment(self) -> AugmentConfig:
+        return AugmentConfig.from_config(self.config)
 
 
 def pc_groups(config: ml_collections.ConfigDict, model: MLAConfig) -> tuple[int, int]:
@@ -105,6 +111,8 @@ def compute_losses(modules: TrainModules, params: dict, batch: Batch, rng: jax.A
     cfg = modules.config
     model = modules.model
     obs = stage_observation(batch.observation, cfg.inputs)
+    # an independent stream from the diffusion noise's (which draws from rng itself)
+    obs = augment_observation(jax.random.fold_in(rng, 0x5A4D), obs, modules.augment)
     b = obs.batch_size
     r = int(cfg.loss.diffusion_repeats)
     noised = diffusion_lib.noise_actions(rng, modules.schedule, batch.actions, r)  # [r * B], copy-major

@@ -11,6 +11,7 @@ import importlib
 from mla_jax.errors import UnknownNameError
 
 from mla_jax.sim.experts.base import (  # noqa: F401  (the package's public API)
+    ActionNoise,
     Expert,
     ExpertState,
     ExpertTrajectory,

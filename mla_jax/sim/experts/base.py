@@ -120,8 +120,38 @@ class ExpertTrajectory:
     tactile: jax.Array  # f32[B, T, A, 12] noise-free tactile after each step
 
 
+@dataclasses.dataclass(frozen=True)
+class ActionNoise:
+    """Noise on the actions an expert *executes* while its clean actions are recorded (DART,
+    Laskey et al. 2017): the demonstrations then visit states a little off the expert's own path
+    and show how the expert recovers from them, which a cloned policy needs once its own small
+    errors push it there. ``pos``: metres (per axis, per control step), ``rot``: radians (per
+    Euler angle); the gripper command is never perturbed. Zero: none."""
+
+    pos: float = 0.0
+    rot: float = 0.0
+
+    def __post_init__(self):
+        if not (self.pos >= 0 and self.rot >= 0):
+            raise ValueError(f"ActionNoise needs pos >= 0 and rot >= 0, got pos={self.pos!r}, rot={self.rot!r}")
+
+    @property
+    def active(self) -> bool:
+        return self.pos > 0 or self.rot > 0
+
+    def sample(self, key: jax.Array, num_arms: int) -> jax.Array:
+        """f32[7 * num_arms]: per arm 3 position, 3 rotation, 0 for the gripper."""
+        z = jax.random.normal(key, (num_arms, 7))
+        scale = jnp.array([self.pos] * 3 + [self.rot] * 3 + [0.0], jnp.float32)
+        return (z * scale).reshape(-1)
+
+
+# the noise stream of an episode: its reset key folded with this (the reset itself uses the key)
+_NOISE_STREAM = 0xDA27
+
+
 def make_expert_rollout(env: RigEnv, expert: Expert, num_steps: int, *, observe: bool = True,
-                        render: bool = True, devices=None):
+                        render: bool = True, devices=None, action_noise: Optional[ActionNoise] = None):
     """A compiled ``keys f32[B] -> (final SimState, ExpertTrajectory)`` running the expert, the
     environments split over ``devices`` (default: the host's CPU devices; :mod:`mla_jax.sim.batching`).
 
@@ -130,27 +160,34 @@ def make_expert_rollout(env: RigEnv, expert: Expert, num_steps: int, *, observe:
     ``render=False`` skips the cameras (``RigEnv.observe(render=False)``: image, depth and
     point cloud are zeros) and keeps the proprioceptive and tactile fields: a cheap way to
     record the per-step state, tactile, action and phase of demonstrations (e.g. to check a
-    keyframe rule against the expert's phase changes). One ``scan`` over control steps of a
+    keyframe rule against the expert's phase changes). ``action_noise``: the executed actions
+    are the recorded ones plus this noise (:class:`ActionNoise`), drawn from each episode's reset
+    key, so an episode is reproducible from its key. One ``scan`` over control steps of a
     ``vmap`` over environments.
     """
+    noise = action_noise if action_noise is not None and action_noise.active else None
 
-    def one(carry, _):
-        sim, es = carry
+    def clip(action):
+        return jnp.concatenate([control.clip_action(action[7 * i : 7 * i + 7]) for i in range(env.num_arms)])
+
+    def one(carry, t):
+        sim, es, noise_key = carry
         obs = env.observe(sim, render=render) if observe else None
         action, es_next = expert.act(es, sim)
-        action = jnp.concatenate(
-            [control.clip_action(action[7 * i : 7 * i + 7]) for i in range(env.num_arms)]
-        )
-        nxt = env.step(sim, action)
+        action = clip(action)
+        executed = action if noise is None else clip(action + noise.sample(jax.random.fold_in(noise_key, t),
+                                                                           env.num_arms))
+        nxt = env.step(sim, executed)
         out = (obs, action, es.phase, env.success(nxt), env.progress(nxt), nxt.info, nxt.tactile)
-        return (nxt, es_next), out
+        return (nxt, es_next, noise_key), out
 
     def run(keys):
         sims = jax.vmap(env.reset)(keys)
         ess = jax.vmap(lambda _: initial_expert_state())(keys)
-        step = jax.vmap(one, in_axes=((0, 0), None))
-        (final, _), (obs, action, phase, succ, prog, info, tac) = jax.lax.scan(
-            lambda c, x: step(c, x), (sims, ess), None, length=num_steps
+        noise_keys = jax.vmap(lambda k: jax.random.fold_in(k, _NOISE_STREAM))(keys)
+        step = jax.vmap(one, in_axes=((0, 0, 0), None))
+        (final, _, _), (obs, action, phase, succ, prog, info, tac) = jax.lax.scan(
+            step, (sims, ess, noise_keys), jnp.arange(num_steps)
         )
         swap = lambda x: jnp.swapaxes(x, 0, 1)
         return final, ExpertTrajectory(
