@@ -53,6 +53,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--episodes", type=int, default=10, help="episodes per task")
     p.add_argument("--batch", type=int, default=8, help="environments simulated at once")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--demo-resets", type=pathlib.Path, default=None, metavar="DATASET_DIR",
+                   help="reset the scenes of this rig dataset's episodes (its first --episodes), e.g. the "
+                        "training demonstrations: success there and on fresh resets tells memorizing from "
+                        "closed-loop failure (default: fresh reset keys from --seed)")
     p.add_argument("--ddim-steps", type=int, default=None, help="default: the checkpoint's num_ddim_steps")
     p.add_argument("--no-ema", action="store_true",
                    help="run the trained weights even when the checkpoint holds their moving average")
@@ -140,9 +144,23 @@ def evaluate_task(args, name: str, out_dir: pathlib.Path) -> tuple[report_lib.Ta
     horizon = args.max_steps or env.episode_length
     run = rollout.make_fused_evaluation(env, controller, horizon, record=args.videos > 0)
     num_batches = -(-args.episodes // batch)
-    success, progress, length, timings = [], [], [], []
+    demo_seeds = None
+    if args.demo_resets is not None:
+        from mla_jax.errors import ConfigError
+        from mla_jax.sim.make_demos import dataset_seeds
+
+        demo_seeds = dataset_seeds(args.demo_resets)
+        if demo_seeds.size < args.episodes:
+            raise ConfigError(f"--demo-resets {args.demo_resets} holds {demo_seeds.size} episodes, "
+                             f"fewer than --episodes {args.episodes}")
+        # pad the last batch with the first seed (its rows are not counted)
+        demo_seeds = np.concatenate([demo_seeds[:args.episodes],
+                                     np.full(num_batches * batch - args.episodes, demo_seeds[0])])
+    success, progress, length, timings, videos = [], [], [], [], []
     for i in tqdm(range(num_batches), desc=name, unit="batch"):
         keys, policy_key = rollout.evaluation_keys(args.seed, name, i, batch)
+        if demo_seeds is not None:
+            keys = jax.vmap(jax.random.PRNGKey)(demo_seeds[i * batch:(i + 1) * batch])  # as make_demos reset them
         start = time.perf_counter()
         outcome = jax.block_until_ready(run(keys, policy_key))
         timings.append(time.perf_counter() - start)
@@ -153,7 +171,7 @@ def evaluate_task(args, name: str, out_dir: pathlib.Path) -> tuple[report_lib.Ta
         if i == 0 and args.videos > 0:
             for e in range(min(args.videos, take)):
                 frames = video.tactile_video_frames(np.asarray(outcome.frames[e]), np.asarray(outcome.tactile[e]))
-                video.write_video(out_dir / "videos" / f"{name}_{e:02d}.gif", frames)
+                videos.append(video.write_video(out_dir / "videos" / f"{name}_{e:02d}.gif", frames))
     result = report_lib.summarize_task(name, success, progress, length)
     # the first batch includes compilation; the steady rate is over the others when there are any
     steady = timings[1:] or timings
@@ -174,7 +192,7 @@ def evaluate_task(args, name: str, out_dir: pathlib.Path) -> tuple[report_lib.Ta
         loop(keys, policy_key)
         loop_rate = batch / (time.perf_counter() - start)
         speed.update(python_loop_episodes_per_s=loop_rate, fused_over_loop=speed["episodes_per_s"] / loop_rate)
-    return result, speed
+    return result, speed, videos
 
 
 @report_user_errors
@@ -192,9 +210,9 @@ def main(argv=None) -> int:
         print(f"predictions: {len(written['samples'])} figures in {out_dir / 'predictions'}")
         if not names:
             return 0
-    results, speeds = [], {}
+    results, speeds, videos = [], {}, {}
     for name in names:
-        result, speed = evaluate_task(args, name, out_dir)
+        result, speed, videos[name] = evaluate_task(args, name, out_dir)
         results.append(result)
         speeds[name] = speed
     meta = {
@@ -202,9 +220,11 @@ def main(argv=None) -> int:
         "episodes": args.episodes,
         "batch": args.batch,
         "seed": args.seed,
+        "reset_keys": f"episodes of {args.demo_resets}" if args.demo_resets else "fresh (evaluation_keys)",
         "speed": speeds,
     }
     path = report_lib.write_report(out_dir / "report.json", results, meta)
+    report_lib.write_html_report(out_dir / "report.html", results, meta, videos)
     print(report_lib.format_table(results))
     for name, s in speeds.items():
         line = (f"{name}: {s['episodes_per_s']:.2f} episodes/s fused (B={s['batch']} over {s['env_devices']} device(s), "
@@ -214,7 +234,7 @@ def main(argv=None) -> int:
         if "fused_over_loop" in s:
             line += f", {s['python_loop_episodes_per_s']:.3f} Python loop, ratio {s['fused_over_loop']:.1f}x"
         print(line)
-    print(f"report: {path}")
+    print(f"report: {path} (and {path.with_suffix('.html').name} beside it)")
     return 0
 
 

@@ -56,6 +56,10 @@ def test_two_lift_fragile_demos_round_trip(tmp_path):
         # Grasping shows up in the tactile signal.
         assert max(float(s["observation"]["tactile"][0, 0]) for s in steps) > 1.0
     assert seeds == sorted(seeds) and len(set(seeds)) == 2
+    # what evaluate.py --demo-resets reads: the same seeds, in stored order
+    assert make_demos.dataset_seeds(path).tolist() == seeds
+    with pytest.raises(FileNotFoundError, match="no dataset_info.json"):
+        make_demos.dataset_seeds(tmp_path)
 
 
 def test_cli_rejects_unknown_task(capsys):

@@ -99,3 +99,56 @@ def write_report(path: str | pathlib.Path, results: Sequence[TaskResult], meta: 
     tmp.write_text(json.dumps(payload, indent=2))
     tmp.replace(path)
     return path
+
+
+def write_html_report(path: str | pathlib.Path, results: Sequence[TaskResult], meta: dict,
+                      videos: dict[str, Sequence[str | pathlib.Path]] | None = None) -> pathlib.Path:
+    """Writes one self-contained HTML page beside report.json: the success table with Wilson 95%
+    intervals, each episode's outcome (a cell per episode: success, progress and length on hover),
+    the evaluation's settings and speed, and the recorded videos (``videos``: task -> GIF paths,
+    linked relative to the page). Returns the path."""
+    import html
+
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    esc = lambda x: html.escape(str(x))
+    rows = "".join(
+        f"<tr><td>{esc(r.task)}</td><td>{r.episodes}</td><td>{r.successes}</td><td>{r.success_rate:.2f}</td>"
+        f"<td>[{r.ci_low:.2f}, {r.ci_high:.2f}]</td><td>{r.mean_progress:.2f}</td><td>{r.mean_length:.1f}</td></tr>"
+        for r in results)
+    sections = []
+    for r in results:
+        cells = "".join(
+            f'<span class="ep {"ok" if s else "fail"}" title="episode {i}: '
+            f'{"success" if s else "failure"}, progress {p:.2f}, {n} steps">{i}</span>'
+            for i, (s, p, n) in enumerate(zip(r.per_episode_success, r.per_episode_progress, r.per_episode_length)))
+        clips = "".join(
+            f'<figure><img src="{esc(pathlib.Path(v).resolve().relative_to(path.parent.resolve()).as_posix())}" '
+            f'alt="{esc(r.task)} episode video"><figcaption>{esc(pathlib.Path(v).stem)}</figcaption></figure>'
+            for v in (videos or {}).get(r.task, []))
+        sections.append(f"<h2>{esc(r.task)}</h2><div class=\"eps\">{cells}</div>"
+                        + (f"<div class=\"videos\">{clips}</div>" if clips else ""))
+    settings = esc(json.dumps(meta, indent=2, default=str))
+    page = f"""<!DOCTYPE html>
+<html lang="en"><head><meta charset="utf-8"><title>MLA-JAX evaluation: {esc(meta.get("checkpoint", ""))}</title>
+<style>
+body {{ font-family: sans-serif; margin: 2em; }}
+table {{ border-collapse: collapse; }} td, th {{ border: 1px solid #ccc; padding: 4px 10px; text-align: right; }}
+td:first-child, th:first-child {{ text-align: left; }}
+.eps {{ display: flex; flex-wrap: wrap; gap: 2px; max-width: 60em; }}
+.ep {{ width: 2.2em; text-align: center; font-size: 0.75em; color: white; padding: 2px 0; }}
+.ok {{ background: #2e8b57; }} .fail {{ background: #c0392b; }}
+.videos {{ display: flex; flex-wrap: wrap; gap: 1em; }} img {{ image-rendering: pixelated; min-width: 256px; }}
+pre {{ background: #f6f6f6; padding: 1em; }}
+</style></head><body>
+<h1>Evaluation of {esc(meta.get("checkpoint", ""))}</h1>
+<table><tr><th>task</th><th>episodes</th><th>successes</th><th>success</th><th>Wilson 95%</th>
+<th>mean progress</th><th>mean length</th></tr>{rows}</table>
+{"".join(sections)}
+<h2>Settings</h2><pre>{settings}</pre>
+</body></html>
+"""
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(page)
+    tmp.replace(path)
+    return path

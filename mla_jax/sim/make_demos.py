@@ -34,6 +34,26 @@ def episode_seeds(seed: int, start: int, count: int) -> np.ndarray:
     return seed * SEED_STRIDE + np.arange(start, start + count, dtype=np.int64)
 
 
+def dataset_seeds(dataset_dir) -> np.ndarray:
+    """The reset seeds of a rig dataset's episodes, in stored order -> i64[E]
+    (``PRNGKey(seed)`` resets episode e's scene as it was demonstrated)."""
+    import tensorflow as tf
+    import tensorflow_datasets as tfds
+
+    from mla_jax.data.errors import DataError
+    from mla_jax.errors import MissingPathError
+
+    path = Path(dataset_dir).expanduser()
+    if not (path / "dataset_info.json").is_file():
+        raise MissingPathError(f"{path}: no dataset_info.json (not a TFDS dataset directory)")
+    builder = tfds.builder_from_directory(str(path))
+    if "episode_metadata" not in builder.info.features or "seed" not in builder.info.features["episode_metadata"]:
+        raise DataError(f"{path}: its episodes record no episode_metadata/seed (not made by make_demos)")
+    ds = builder.as_dataset(split="train", decoders={"steps": tfds.decode.SkipDecoding()})
+    ds = ds.map(lambda ep: ep["episode_metadata"]["seed"], num_parallel_calls=tf.data.AUTOTUNE)
+    return np.fromiter((int(x) for x in tfds.as_numpy(ds)), np.int64)
+
+
 def split_episodes(traj, done_phase: int, seeds: np.ndarray, task, *, wrist: bool) -> list:
     """Host-side numpy episodes from a batched ``ExpertTrajectory``; failures come back as ``None``.
 

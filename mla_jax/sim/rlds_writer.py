@@ -24,6 +24,7 @@ write of the same dataset deletes what a killed writer left (``remove_stale_temp
 """
 from __future__ import annotations
 
+import contextlib
 import itertools
 import json
 import os
@@ -123,6 +124,20 @@ def rlds_features(image_hw: tuple[int, int], num_arms: int, num_points: int = 10
     )
 
 
+@contextlib.contextmanager
+def _tfds_bars_off():
+    """TFDS's own preparation bars (splits, examples, shuffling) off for the block, then as before."""
+    import tensorflow_datasets as tfds
+    from tensorflow_datasets.core.utils import tqdm_utils
+
+    was = getattr(tqdm_utils, "_active", True)
+    tfds.disable_progress_bar()
+    try:
+        yield
+    finally:
+        tfds.display_progress_bar(was)
+
+
 def write_rlds_dataset(
     episodes: Iterable[Mapping[str, Any]],
     out_dir: str | os.PathLike,
@@ -198,7 +213,8 @@ def write_rlds_dataset(
             description=description or f"MLA rig demonstrations ({name}).",
             disable_shuffling=True,  # keep episodes in generation order (seed order)
         )
-        builder.download_and_prepare(download_config=tfds.download.DownloadConfig(try_download_gcs=False))
+        with _tfds_bars_off():  # the caller shows its own progress (make_demos: one bar of episodes)
+            builder.download_and_prepare(download_config=tfds.download.DownloadConfig(try_download_gcs=False))
         # The metadata was captured before the generator ran; refresh it with the final counts.
         if final_metadata is not None:
             metadata = {**metadata, **dict(final_metadata())}
