@@ -126,7 +126,13 @@ class ActionNoise:
     Laskey et al. 2017): the demonstrations then visit states a little off the expert's own path
     and show how the expert recovers from them, which a cloned policy needs once its own small
     errors push it there. ``pos``: metres (per axis, per control step), ``rot``: radians (per
-    Euler angle); the gripper command is never perturbed. Zero: none."""
+    Euler angle); the gripper command is never perturbed. Zero: none.
+
+    With action chunks this is not free: the recorded actions after step t react to noise drawn
+    after t, which the policy cannot foresee, so a chunk target carries that noise. On
+    press_stamp's privileged rung (tiny preset, batch 64, 10k steps) 300 such demonstrations at
+    (2 mm, 0.01 rad) ended at a diffusion loss of 0.017 (0.0009 on 100 clean ones) and scored
+    24 / 50 against the clean data's 32 / 50 (README, "The full rung"); the rig's scripts keep it off."""
 
     pos: float = 0.0
     rot: float = 0.0
