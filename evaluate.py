@@ -149,7 +149,7 @@ def evaluate_task(args, name: str, out_dir: pathlib.Path) -> tuple[report_lib.Ta
         from mla_jax.errors import ConfigError
         from mla_jax.sim.make_demos import dataset_seeds
 
-        demo_seeds = dataset_seeds(args.demo_resets)
+        demo_seeds = dataset_seeds(args.demo_resets, task=name)
         if demo_seeds.size < args.episodes:
             raise ConfigError(f"--demo-resets {args.demo_resets} holds {demo_seeds.size} episodes, "
                              f"fewer than --episodes {args.episodes}")

@@ -58,6 +58,9 @@ def test_two_lift_fragile_demos_round_trip(tmp_path):
     assert seeds == sorted(seeds) and len(set(seeds)) == 2
     # what evaluate.py --demo-resets reads: the same seeds, in stored order
     assert make_demos.dataset_seeds(path).tolist() == seeds
+    assert make_demos.dataset_seeds(path, task="lift_fragile").tolist() == seeds
+    with pytest.raises(ValueError, match="holds 'lift_fragile' episodes, not 'press_stamp'"):
+        make_demos.dataset_seeds(path, task="press_stamp")
     with pytest.raises(FileNotFoundError, match="no dataset_info.json"):
         make_demos.dataset_seeds(tmp_path)
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
 import pathlib
 from typing import Sequence
 
@@ -123,7 +124,7 @@ def write_html_report(path: str | pathlib.Path, results: Sequence[TaskResult], m
             f'{"success" if s else "failure"}, progress {p:.2f}, {n} steps">{i}</span>'
             for i, (s, p, n) in enumerate(zip(r.per_episode_success, r.per_episode_progress, r.per_episode_length)))
         clips = "".join(
-            f'<figure><img src="{esc(pathlib.Path(v).resolve().relative_to(path.parent.resolve()).as_posix())}" '
+            f'<figure><img src="{esc(pathlib.Path(os.path.relpath(v, path.parent)).as_posix())}" '
             f'alt="{esc(r.task)} episode video"><figcaption>{esc(pathlib.Path(v).stem)}</figcaption></figure>'
             for v in (videos or {}).get(r.task, []))
         sections.append(f"<h2>{esc(r.task)}</h2><div class=\"eps\">{cells}</div>"

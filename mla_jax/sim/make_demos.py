@@ -34,9 +34,10 @@ def episode_seeds(seed: int, start: int, count: int) -> np.ndarray:
     return seed * SEED_STRIDE + np.arange(start, start + count, dtype=np.int64)
 
 
-def dataset_seeds(dataset_dir) -> np.ndarray:
+def dataset_seeds(dataset_dir, task: Optional[str] = None) -> np.ndarray:
     """The reset seeds of a rig dataset's episodes, in stored order -> i64[E]
-    (``PRNGKey(seed)`` resets episode e's scene as it was demonstrated)."""
+    (``PRNGKey(seed)`` resets episode e's scene as it was demonstrated). ``task``: raise unless
+    the dataset's metadata names this task (a seed resets only its own task's scene)."""
     import tensorflow as tf
     import tensorflow_datasets as tfds
 
@@ -48,7 +49,11 @@ def dataset_seeds(dataset_dir) -> np.ndarray:
         raise MissingPathError(f"{path}: no dataset_info.json (not a TFDS dataset directory)")
     builder = tfds.builder_from_directory(str(path))
     if "episode_metadata" not in builder.info.features or "seed" not in builder.info.features["episode_metadata"]:
-        raise DataError(f"{path}: its episodes record no episode_metadata/seed (not made by make_demos)")
+        raise DataError(f"{path}: its episodes record no episode_metadata/seed (not made by make_demos)",
+                        dataset=builder.name)
+    recorded = (builder.info.metadata or {}).get("task")
+    if task is not None and recorded != task:
+        raise DataError(f"{path} holds {recorded!r} episodes, not {task!r}'s", dataset=builder.name)
     ds = builder.as_dataset(split="train", decoders={"steps": tfds.decode.SkipDecoding()})
     ds = ds.map(lambda ep: ep["episode_metadata"]["seed"], num_parallel_calls=tf.data.AUTOTUNE)
     return np.fromiter((int(x) for x in tfds.as_numpy(ds)), np.int64)

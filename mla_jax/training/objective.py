@@ -110,9 +110,10 @@ def compute_losses(modules: TrainModules, params: dict, batch: Batch, rng: jax.A
     """
     cfg = modules.config
     model = modules.model
-    obs = stage_observation(batch.observation, cfg.inputs)
+    # augmented before staging, so a withheld modality stays exactly the zeros evaluation feeds;
     # an independent stream from the diffusion noise's (which draws from rng itself)
-    obs = augment_observation(jax.random.fold_in(rng, 0x5A4D), obs, modules.augment)
+    obs = augment_observation(jax.random.fold_in(rng, 0x5A4D), batch.observation, modules.augment)
+    obs = stage_observation(obs, cfg.inputs)
     b = obs.batch_size
     r = int(cfg.loss.diffusion_repeats)
     noised = diffusion_lib.noise_actions(rng, modules.schedule, batch.actions, r)  # [r * B], copy-major
