@@ -105,13 +105,19 @@ def load_bundle(checkpoint: pathlib.Path, task_name: str, ema: bool = True) -> r
     return bundle
 
 
-def controller_for(args, task, env, batch: int) -> tuple[rollout.Controller, str]:
-    """The task's controller and its execution mode ('chunks' or 'keyframes')."""
+def controller_for(args, task, env, batch: int,
+                   bundle: rollout.PolicyBundle | None = None) -> tuple[rollout.Controller, str]:
+    """The task's controller and its execution mode ('chunks' or 'keyframes'); ``bundle``: the
+    policy, when already loaded (else read from ``args.checkpoint``)."""
     if args.expert:
         return rollout.expert_controller(env), "chunks"
+    from mla_jax.errors import ConfigError
     from mla_jax.training.checkpoints import CheckpointMismatchError
 
-    bundle = load_bundle(args.checkpoint, task.name, ema=not args.no_ema)
+    bundle = bundle or load_bundle(args.checkpoint, task.name, ema=not args.no_ema)
+    if "wrist_image" in bundle.config.modalities and len(env.scene.cameras) < 2:
+        raise ConfigError(f"the policy reads the wrist camera, and the environment of {task.name!r} renders none: "
+                          "build it with make_env(task, wrist_camera=True)")
     if bundle.config.num_arms != env.num_arms:
         raise CheckpointMismatchError(
             f"checkpoint model has num_arms={bundle.config.num_arms}, task {task.name!r} has {env.num_arms}"
@@ -138,9 +144,12 @@ def evaluate_task(args, name: str, out_dir: pathlib.Path) -> tuple[report_lib.Ta
     from mla_jax.sim.tasks import get_task
 
     task = get_task(name)
-    env = make_env(task)
+    bundle = None if args.expert else load_bundle(args.checkpoint, name, ema=not args.no_ema)
+    # a wrist-camera policy needs the camera on the hand rendered (the tasks leave it off)
+    wrist = bundle is not None and "wrist_image" in bundle.config.modalities
+    env = make_env(task, wrist_camera=True if wrist else None)
     batch = min(args.batch, args.episodes)
-    controller, execution = controller_for(args, task, env, batch)
+    controller, execution = controller_for(args, task, env, batch, bundle)
     horizon = args.max_steps or env.episode_length
     run = rollout.make_fused_evaluation(env, controller, horizon, record=args.videos > 0)
     num_batches = -(-args.episodes // batch)

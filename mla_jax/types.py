@@ -4,6 +4,9 @@ Conventions (every producer and consumer follows these):
 
 * Arrays carry a leading batch axis ``B``. ``A`` is the number of arms (1 or 2).
 * ``image`` is RGB float32 in [0, 1], shape ``[B, H, W, 3]`` (the model's main camera).
+* ``wrist_image`` is the camera on arm 0's hand, as ``image`` (``[B, H, W, 3]`` at the model's
+  ``image_size``), for policies whose ``modalities`` list ``'wrist_image'``; a batch for a
+  policy without it may carry a ``[B, 1, 1, 3]`` zero placeholder (always absent).
 * ``point_cloud`` is float32 ``[B, N, 3]`` in the world frame, metres (N = 1024 by default).
 * ``tactile`` is float32 ``[B, A, 12]``: per arm two fingertip sensors (left pad, then right
   pad), 6 values each, layout ``[F_n, F_t, cos(theta), sin(theta), F_t1, F_t2]`` in newtons
@@ -41,6 +44,7 @@ TACTILE_DIM_PER_ARM = 12
 @flax.struct.dataclass
 class Observation:
     image: jax.Array  # f32[B, H, W, 3] in [0, 1]
+    wrist_image: jax.Array  # f32[B, H, W, 3] in [0, 1] (or the [B, 1, 1, 3] absent placeholder)
     point_cloud: jax.Array  # f32[B, N, 3] world frame
     tactile: jax.Array  # f32[B, A, 12]
     state: jax.Array  # f32[B, S]
@@ -50,6 +54,7 @@ class Observation:
     extrinsics: jax.Array  # f32[B, 4, 4] world -> camera
     fingertip_pos: jax.Array  # f32[B, A, 3]
     image_present: jax.Array  # bool[B]
+    wrist_image_present: jax.Array  # bool[B]
     point_cloud_present: jax.Array  # bool[B]
     tactile_present: jax.Array  # bool[B]
     state_present: jax.Array  # bool[B]
@@ -70,9 +75,10 @@ class Observation:
         return self.replace(**changes) if changes else self
 
 
-# observation field -> its presence flag
+# observation field -> its presence flag (a modality's name is the field its tokenizer reads)
 MODALITY_FLAGS = {
     "image": "image_present",
+    "wrist_image": "wrist_image_present",
     "point_cloud": "point_cloud_present",
     "tactile": "tactile_present",
     "state": "state_present",
@@ -112,6 +118,7 @@ def empty_observation(
     eye = jnp.broadcast_to(jnp.eye(3, dtype=jnp.float32), (b, 3, 3))
     return Observation(
         image=jnp.zeros((b, image_size, image_size, 3), jnp.float32),
+        wrist_image=jnp.zeros((b, image_size, image_size, 3), jnp.float32),
         point_cloud=jnp.zeros((b, num_points, 3), jnp.float32),
         tactile=jnp.zeros((b, num_arms, TACTILE_DIM_PER_ARM), jnp.float32),
         state=jnp.zeros((b, state_dim), jnp.float32),
@@ -121,6 +128,7 @@ def empty_observation(
         extrinsics=jnp.broadcast_to(jnp.eye(4, dtype=jnp.float32), (b, 4, 4)),
         fingertip_pos=jnp.zeros((b, num_arms, 3), jnp.float32),
         image_present=jnp.zeros((b,), bool),
+        wrist_image_present=jnp.zeros((b,), bool),
         point_cloud_present=jnp.zeros((b,), bool),
         tactile_present=jnp.zeros((b,), bool),
         state_present=jnp.zeros((b,), bool),

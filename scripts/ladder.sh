@@ -2,6 +2,7 @@
 # The ladder of evidence that trained policies work in the rig, one rung per call:
 #   RUNG=privileged TASK=press_stamp bash scripts/ladder.sh   # object poses in the state, no perception
 #   RUNG=full       TASK=lift_fragile bash scripts/ladder.sh  # image, point cloud, tactile, state, text
+#   RUNG=full WRIST=1 ... adds the camera on the hand (demonstrations recorded with it)
 # Each rung: expert demonstrations (reused when present) -> SFT -> closed-loop evaluation on reset
 # keys that no demonstration used, with Wilson 95% intervals. Outputs under $OUT
 # (default runs/ladder/<rung>_<task>): train/ (checkpoints, metrics.jsonl), eval/report.json.
@@ -34,7 +35,7 @@ if [ ! -f "$data/dataset_info.json" ]; then
   # recorded (recovery demonstrations, DART; experts.ActionNoise)
   # shellcheck disable=SC2086
   python -m mla_jax.sim.make_demos --task "$TASK" --episodes "$EPISODES" --out "$DEMOS" \
-    --action-noise ${ACTION_NOISE:-0 0}
+    --action-noise ${ACTION_NOISE:-0 0} $([ "${WRIST:-0}" = 1 ] && echo --wrist-camera)
 fi
 
 common=(--config.workdir="$OUT/train" --config.steps="$STEPS" --config.batch_size="$BATCH"
@@ -75,7 +76,11 @@ case "$RUNG" in
     rung=(--config.model.preset="${PRESET:-rig}" --config.model.num_arms="$arms"
           --config.loss.contrastive_weight="${CONTRAST:-0.1}" --config.mesh.data="${MESH_DATA:-1}"
           --config.augment.image_shift="${IMAGE_SHIFT:-4}" --config.augment.point_jitter="${POINT_JITTER:-0.001}"
-          --config.augment.state_noise="${STATE_NOISE:-0.0}") ;;
+          --config.augment.state_noise="${STATE_NOISE:-0.0}")
+    # WRIST=1: the wrist camera as a second image input (its own 16 patch tokens)
+    if [ "${WRIST:-0}" = 1 ]; then
+      rung+=(--config.model.modalities="('point_cloud','image','wrist_image','tactile','state')")
+    fi ;;
   *) echo "unknown RUNG=$RUNG (privileged | full)" >&2; exit 2 ;;
 esac
 

@@ -349,3 +349,24 @@ def test_cached_samples_equal_the_uncached_ones_and_repeat(rig_dir, tmp_path):
         np.testing.assert_array_equal(np.asarray(a.observation.image), np.asarray(b.observation.image))
         np.testing.assert_array_equal(np.asarray(a.observation.point_cloud), np.asarray(b.observation.point_cloud))
         np.testing.assert_array_equal(np.asarray(a.actions), np.asarray(b.actions))
+
+
+def test_wrist_camera_batches_only_for_a_model_that_reads_it(rig_dir, tmp_path):
+    episodes = []
+    for i in range(2):
+        ep = synthetic.episode(num_frames=FRAMES, image_size=IMG, num_points=PTS, seed=i)
+        ep["observation"]["wrist_image"] = 255 - ep["observation"]["image"]  # another colour per frame
+        episodes.append(ep)
+    wrist_dir = synthetic.write_rig_dataset(tmp_path / "wrist", "push", episodes=episodes, image_size=IMG,
+                                            num_points=PTS)
+    cfg = _config(wrist_dir, tmp_path)
+    (read,) = _batches(cfg, stage="sft", limit=1, wrist_image=True)
+    obs = read.observation
+    assert obs.wrist_image.shape == (4, 24, 24, 3) and obs.wrist_image.dtype == np.float32
+    assert obs.wrist_image_present.all()
+    np.testing.assert_allclose(obs.wrist_image, 1.0 - obs.image, atol=1e-5)  # the same frame's wrist view
+    (plain,) = _batches(cfg, stage="sft", limit=1)  # a model without it: the absent placeholder
+    assert plain.observation.wrist_image.shape == (4, 1, 1, 3) and not plain.observation.wrist_image_present.any()
+    assert not plain.observation.wrist_image.any()
+    with pytest.raises(DataError, match=r"observation/wrist_image.*recorded without one.*--wrist-camera"):
+        _batches(_config(rig_dir, tmp_path), stage="sft", limit=1, wrist_image=True)

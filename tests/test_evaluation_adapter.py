@@ -90,3 +90,20 @@ def test_adapter_withholds_what_the_policy_was_not_trained_on():
     assert float(jnp.abs(blind.tactile).sum()) == 0.0 and not bool(blind.tactile_present.any())
     np.testing.assert_array_equal(np.asarray(blind.image), np.asarray(full.image))
     assert bool(blind.point_cloud_present.all()) and bool(blind.state_present.all())
+
+
+def test_adapter_feeds_the_wrist_camera_only_to_a_policy_that_reads_it():
+    rng = np.random.default_rng(3)
+    rig = _rig_batch(rng, hw=56)
+    rig = rig.replace(wrist_image=jnp.asarray(rng.integers(0, 256, rig.image.shape), jnp.uint8))
+    tokens, mask = jnp.zeros((2, 24), jnp.int32), jnp.ones((2, 24), bool)
+    wrist_cfg = mla_config("tiny", modalities=("image", "wrist_image", "state"))
+    obs = rig_to_model_observation(rig, tokens, mask, wrist_cfg, None)
+    expected = jax.image.resize(rig.wrist_image.astype(jnp.float32) / 255.0, (2, 28, 28, 3), "bilinear")
+    np.testing.assert_allclose(np.asarray(obs.wrist_image), np.asarray(expected), atol=1e-6)
+    assert np.asarray(obs.wrist_image_present).all()
+    # withheld (a policy trained without it): zeros and absent, like any other input
+    held = rig_to_model_observation(rig, tokens, mask, wrist_cfg, None, inputs=("image", "state"))
+    assert not np.asarray(held.wrist_image).any() and not np.asarray(held.wrist_image_present).any()
+    plain = rig_to_model_observation(rig, tokens, mask, mla_config("tiny"), None)
+    assert plain.wrist_image.shape == (2, 1, 1, 3) and not np.asarray(plain.wrist_image_present).any()

@@ -73,3 +73,18 @@ def test_cli_rejects_unknown_task(capsys):
 
 def test_episode_seeds_are_reproducible():
     np.testing.assert_array_equal(make_demos.episode_seeds(3, 4, 2), [3_000_004, 3_000_005])
+
+
+@pytest.mark.slow
+def test_wrist_camera_demos_record_the_hand_view(tmp_path):
+    import tensorflow_datasets as tfds
+
+    make_demos.main(["--task", "press_stamp", "--episodes", "1", "--out", str(tmp_path), "--batch", "2",
+                     "--wrist-camera", "--no-progress"])
+    builder = tfds.builder_from_directory(str(tmp_path / "mla_rig_press_stamp" / "1.0.0"))
+    assert builder.info.metadata["wrist_image_present"] is True
+    (ep,) = list(tfds.as_numpy(builder.as_dataset(split="train")))
+    wrist = np.stack([s["observation"]["wrist_image"] for s in ep["steps"]])
+    main = np.stack([s["observation"]["image"] for s in ep["steps"]])
+    assert wrist.shape == main.shape and wrist.std() > 5  # a rendered view, not the zeros of no camera
+    assert np.abs(wrist.astype(int) - main.astype(int)).mean() > 10  # and another one than the main camera's

@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mla_jax.model.config import MODALITIES, MLAConfig, mla_config
+from mla_jax.model.config import DEFAULT_MODALITIES, MLAConfig, mla_config
 from mla_jax.model.policy import (
     MLAPolicy, init_policy, random_observation, sample_actions, sample_actions_uncached, timestep_embedding,
     token_layout, validate_observation)
@@ -196,7 +196,7 @@ def test_positions_count_real_tokens_only(setup):
     x, t = _actions(cfg, 0)
     obs = _observation(cfg).replace(tactile_present=jnp.zeros((B,), bool))
     with_slot = setup["forward"](params, obs, x, t).prediction
-    cfg_none = dataclasses.replace(cfg, modalities=tuple(m for m in MODALITIES if m != "tactile"))
+    cfg_none = dataclasses.replace(cfg, modalities=tuple(m for m in DEFAULT_MODALITIES if m != "tactile"))
     p = {"params": {k: v for k, v in params["params"].items() if k != "tactile_tokenizer"}}
     without = jax.jit(lambda p, o, x, t: MLAPolicy(cfg_none).apply(p, o, x, t).prediction)(p, obs, x, t)
     np.testing.assert_allclose(np.asarray(with_slot), np.asarray(without), atol=1e-5)
@@ -289,3 +289,35 @@ def test_bfloat16_policy_samples_finite_float32_actions():
     assert cached.dtype == jnp.float32 and np.isfinite(np.asarray(cached)).all()
     # bf16 activations: the two orders of computation agree to bf16 precision only.
     assert np.abs(np.asarray(cached) - np.asarray(full)).max() <= 5e-2 * (1 + np.abs(np.asarray(full)).max())
+
+
+# ----------------------------------------------------------------------------------- wrist camera
+
+def test_wrist_camera_is_a_second_image_input_behind_the_modalities_switch(setup):
+    """'wrist_image' adds its own patch tokens after the main image's; the policy reads them when
+    present and ignores any value when absent; a policy without it takes the 1x1 placeholder."""
+    cfg = dataclasses.replace(setup["cfg"], modalities=DEFAULT_MODALITIES + ("wrist_image",))
+    layout = token_layout(cfg)
+    assert layout["wrist_image"] == (layout["image"][1], layout["image"][1] + 4)
+    assert cfg.prefix_len == setup["cfg"].prefix_len + 4
+    params = init_policy(cfg, jax.random.key(0), B)
+    assert "wrist_image_tokenizer" in params["params"] and "image_tokenizer" in params["params"]
+    fc2 = params["params"]["final_layer"]["fc2"]
+    params["params"]["final_layer"]["fc2"] = {**fc2, "kernel": 0.2 * jax.random.normal(jax.random.key(1),
+                                                                                        fc2["kernel"].shape)}
+    fwd = jax.jit(lambda p, o, x, t: MLAPolicy(cfg).apply(p, o, x, t).prediction)
+    x, t = _actions(cfg, 0)
+    obs = _observation(cfg)
+    other = obs.replace(wrist_image=1.0 - obs.wrist_image)
+    base = np.asarray(fwd(params, obs, x, t))
+    assert np.abs(np.asarray(fwd(params, other, x, t)) - base).max() > 1e-4  # it reads the wrist camera
+    absent = jnp.zeros((B,), bool)
+    np.testing.assert_array_equal(np.asarray(fwd(params, obs.replace(wrist_image_present=absent), x, t)),
+                                  np.asarray(fwd(params, other.replace(wrist_image_present=absent), x, t)))
+    with pytest.raises(ValueError, match=r"observation.wrist_image: expected shape \(2, 28, 28, 3\), found \(2, 1, 1, 3\)"):
+        validate_observation(obs.replace(wrist_image=jnp.zeros((B, 1, 1, 3))), cfg)
+    # the paper's inputs (no wrist camera): the placeholder is accepted and changes nothing
+    plain = _observation(setup["cfg"])
+    placeholder = plain.replace(wrist_image=jnp.zeros((B, 1, 1, 3)), wrist_image_present=absent)
+    np.testing.assert_array_equal(np.asarray(setup["forward"](setup["params"], plain, x, t).prediction),
+                                  np.asarray(setup["forward"](setup["params"], placeholder, x, t).prediction))

@@ -179,3 +179,11 @@ def test_bad_action_shape_raises(env):
     s = jax.eval_shape(env.reset, jax.random.PRNGKey(0))
     with pytest.raises(ValueError, match=r"action must have shape \(7,\)"):
         jax.eval_shape(env.step, s, jnp.zeros((14,)))
+
+
+def test_wrist_camera_switch_overrides_the_task():
+    with_wrist = make_env(FreeTask(), wrist_camera=True)
+    assert [c.name for c in with_wrist.scene.cameras][1:] == ["arm0_wrist"]
+    assert with_wrist.mj_model.cam(with_wrist.scene.camera_ids[1]).name == "arm0_wrist"
+    assert len(make_env(FreeTask(wrist_camera=True), wrist_camera=False).scene.cameras) == 1
+    assert len(make_env(FreeTask(wrist_camera=True)).scene.cameras) == 2  # None: the task's choice

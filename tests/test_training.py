@@ -121,7 +121,7 @@ def test_resume_matches_uninterrupted_run(tmp_path):
     config, params, stats, tok = checkpoints.load_checkpoint(tmp_path / "full")
     assert config == model_config(tiny_config("pretrain", tmp_path))
     assert set(params) == {"params"} and stats is None and tok is None
-    assert checkpoints.load_policy_checkpoint(tmp_path / "full").inputs == ("image", "state")  # pretrain's inputs
+    assert checkpoints.load_policy_checkpoint(tmp_path / "full").inputs == ("image", "wrist_image", "state")  # pretrain's inputs
     saved = jax.tree.leaves(params["params"])
     np.testing.assert_allclose(saved[0], jax.tree.leaves(full["state"].params["policy"])[0])
     cfg_json = json.loads((tmp_path / "full" / "config.json").read_text())

@@ -52,10 +52,11 @@ def _observation(b=64, n=128):
 
     intrinsics, extrinsics = _camera(b, 16, 16)
     return Observation(
-        image=jnp.zeros((b, 16, 16, 3)), point_cloud=jnp.zeros((b, n, 3)), tactile=jnp.zeros((b, 1, 12)),
+        image=jnp.zeros((b, 16, 16, 3)), wrist_image=jnp.zeros((b, 1, 1, 3)), point_cloud=jnp.zeros((b, n, 3)),
+        tactile=jnp.zeros((b, 1, 12)),
         state=jnp.zeros((b, 8)), text_tokens=jnp.zeros((b, 4), jnp.int32), text_mask=jnp.ones((b, 4), bool),
         intrinsics=intrinsics, extrinsics=extrinsics, fingertip_pos=jnp.zeros((b, 1, 3)),
-        image_present=jnp.ones(b, bool), point_cloud_present=jnp.ones(b, bool),
+        image_present=jnp.ones(b, bool), wrist_image_present=jnp.zeros(b, bool), point_cloud_present=jnp.ones(b, bool),
         tactile_present=jnp.ones(b, bool), state_present=jnp.ones(b, bool))
 
 
@@ -81,3 +82,16 @@ def test_bad_settings_name_the_key():
         validate(c)
     c.augment.point_jitter = 0.002
     validate(c)
+
+
+def test_the_wrist_camera_gets_its_own_shift_and_the_placeholder_none():
+    rng = np.random.default_rng(0)
+    obs = _observation(b=16)
+    image = jnp.asarray(rng.uniform(size=(16, 16, 16, 3)), jnp.float32)
+    shifted = augment_observation(jax.random.PRNGKey(0), obs.replace(image=image), AugmentConfig(image_shift=3))
+    assert shifted.wrist_image.shape == (16, 1, 1, 3)  # the absent placeholder passes through
+    both = augment_observation(jax.random.PRNGKey(0), obs.replace(image=image, wrist_image=image),
+                               AugmentConfig(image_shift=3))
+    np.testing.assert_array_equal(np.asarray(both.image), np.asarray(shifted.image))  # the main camera's draw kept
+    assert not np.array_equal(np.asarray(both.wrist_image), np.asarray(image))
+    assert not np.array_equal(np.asarray(both.wrist_image), np.asarray(both.image))  # an independent shift

@@ -9,6 +9,7 @@ Python side tokenizes the instructions and packs numpy ``Batch`` objects.
 """
 from __future__ import annotations
 
+import json
 import logging
 import pathlib
 from typing import Dict, Iterator, List, Optional
@@ -31,9 +32,9 @@ from mla_jax.types import (ACTION_DIM_PER_ARM, STATE_DIM_PER_ARM, TACTILE_DIM_PE
 log = logging.getLogger(__name__)
 
 _DTYPES = {
-    "image": tf.uint8, "future_image": tf.uint8, "future_foreground": tf.bool, "instruction": tf.string,
-    "image_present": tf.bool, "state_present": tf.bool, "point_cloud_present": tf.bool,
-    "tactile_present": tf.bool, "action_mask": tf.bool, "future_present": tf.bool,
+    "image": tf.uint8, "wrist_image": tf.uint8, "future_image": tf.uint8, "future_foreground": tf.bool,
+    "instruction": tf.string, "image_present": tf.bool, "wrist_image_present": tf.bool, "state_present": tf.bool,
+    "point_cloud_present": tf.bool, "tactile_present": tf.bool, "action_mask": tf.bool, "future_present": tf.bool,
 }
 
 
@@ -168,6 +169,7 @@ def make_dataset(
     num_arms: int,
     action_horizon: int,
     state_dim: Optional[int] = None,
+    wrist_image: bool = False,
     stage: str,
     process_index: Optional[int] = None,
     process_count: Optional[int] = None,
@@ -184,6 +186,9 @@ def make_dataset(
       seed: every shuffle and the mixture sampling derive from it (same seed, same batches).
       text_tokenizer: an object with ``batch_encode(instructions, max_len)``.
       image_size, num_points, num_arms, action_horizon: the model's shapes.
+      wrist_image: the model reads the wrist camera: the rig's datasets must have recorded it
+        (``make_demos --wrist-camera``); others feed it absent. Without it the batches carry a
+        ``[B, 1, 1, 3]`` absent placeholder.
       stage: 'pretrain' (image + language + state; point cloud and tactile absent), 'sft'
         (all modalities the dataset has), 'post' (sft + next-keyframe ``FutureTargets``).
       process_index, process_count: default ``jax.process_index()`` / ``jax.process_count()``.
@@ -218,14 +223,17 @@ def make_dataset(
         builder = reader.open_builder(ds_cfg.path, ds_cfg.name)
         _check_split(builder, split, ds_cfg.name)
         spec, source, anchors = resolve_sources(ds_cfg)
+        if wrist_image:
+            _check_wrist_camera(ds_cfg, spec)
         opts = SampleOptions(
             stage=stage, image_size=image_size, num_points=num_points, num_arms=num_arms,
             action_horizon=action_horizon, action_source=source, anchors=anchors, rotation=config.rotation,
             keyframes=resolve_keyframes(config, ds_cfg), point_cloud=config.point_cloud,
-            foreground=config.foreground, state_dim=state_dim)
+            foreground=config.foreground, state_dim=state_dim, wrist_image=wrist_image)
         cache = config.cache_samples
         episodes = reader.episode_dataset(
-            builder, reader.shard_split(split, process_index, process_count), keys=std.step_keys(spec),
+            builder, reader.shard_split(split, process_index, process_count),
+            keys=std.step_keys(spec, wrist_image=wrist_image),
             seed=seed + 7919 * i, shuffle=shuffle and not cache, episode_shuffle_buffer=config.episode_shuffle_buffer,
             repeat=repeat and not cache)
         per_episode = _episodes_to_samples(episodes, ds_cfg.name, spec, statistics[ds_cfg.name], opts, errors,
@@ -251,6 +259,19 @@ def make_dataset(
     return _batches(ds, text_tokenizer, config, stage, errors)
 
 
+def _check_wrist_camera(ds_cfg: DatasetConfig, spec) -> None:
+    """A rig dataset recorded without the wrist camera stores zeros there: refuse to train a
+    wrist-camera policy on it (its metadata says ``wrist_image_present``)."""
+    if spec.kind != "mla_rig":
+        return  # other datasets' wrist views are not read: the model sees the wrist camera absent
+    meta = pathlib.Path(ds_cfg.path) / "metadata.json"
+    if meta.is_file() and not json.loads(meta.read_text()).get("wrist_image_present", False):
+        raise DataError("the model reads the wrist camera ('wrist_image' in model.modalities) but this dataset "
+                        "was recorded without one (metadata.json: wrist_image_present false); regenerate it "
+                        "with `python -m mla_jax.sim.make_demos --wrist-camera`", dataset=ds_cfg.name,
+                        key="observation/wrist_image")
+
+
 def _episodes_to_samples(episodes, name, spec, stats, opts: SampleOptions, errors: list,
                          privileged: bool = False, skip_bad: bool = False) -> tf.data.Dataset:
     structure = episodes.element_spec
@@ -262,7 +283,7 @@ def _episodes_to_samples(episodes, name, spec, stats, opts: SampleOptions, error
         # one episode's zero samples, in the shapes and dtypes of real ones (images before resizing)
         out = []
         for k, dtype in zip(keys, tout):
-            shape = (0, 1, 1, 3) if k in ("image", "future_image") else (0,) + tuple(
+            shape = (0, 1, 1, 3) if k in ("image", "wrist_image", "future_image") else (0,) + tuple(
                 1 if d is None else d for d in _sample_shape(k, opts)[1:])
             out.append(np.zeros(shape, dtype.as_numpy_dtype) if k != "instruction" else np.zeros((0,), object))
         return out
@@ -286,13 +307,15 @@ def _episodes_to_samples(episodes, name, spec, stats, opts: SampleOptions, error
     def per_episode(episode):
         values = tf.numpy_function(process, tf.nest.flatten(episode), tout, stateful=False)
         out = dict(zip(keys, values))
-        for k in ("image", "future_image"):
+        for k in ("image", "wrist_image", "future_image"):
             if k in out:
                 out[k].set_shape((None, None, None, 3))
         if "future_foreground" in out:
             out["future_foreground"].set_shape((None, None, None))
         size = (opts.image_size, opts.image_size)
         out["image"] = _resize_images(out["image"], size)
+        out["wrist_image"] = (_resize_images(out["wrist_image"], size) if opts.wrist_image
+                              else tf.cast(out["wrist_image"], tf.float32))
         if "future_image" in out:
             out["future_image"] = _resize_images(out["future_image"], size)
             mask = tf.image.resize(tf.cast(out["future_foreground"], tf.uint8)[..., None], size, method="nearest")
@@ -313,7 +336,8 @@ def _resize_images(images_u8, size):
 def _sample_shape(key: str, o: SampleOptions):
     s, n, a, h = o.image_size, o.num_points, o.num_arms, o.action_horizon
     shapes = {
-        "image": (s, s, 3), "future_image": (s, s, 3), "future_foreground": (s, s),
+        "image": (s, s, 3), "wrist_image": (s, s, 3) if o.wrist_image else (1, 1, 3), "future_image": (s, s, 3),
+        "future_foreground": (s, s),
         "state": (o.state_dim or a * STATE_DIM_PER_ARM,), "intrinsics": (3, 3), "extrinsics": (4, 4), "fingertip_pos": (a, 3),
         "point_cloud": (n, 3), "future_point_cloud": (n, 3), "tactile": (a, TACTILE_DIM_PER_ARM),
         "future_tactile": (a, TACTILE_DIM_PER_ARM), "actions": (h, a * ACTION_DIM_PER_ARM), "action_mask": (h,),
@@ -343,9 +367,9 @@ def to_batch(b: Dict[str, np.ndarray], tokenizer, max_text_len: int, stage: str,
     instructions = [x.decode("utf-8") if isinstance(x, bytes) else str(x) for x in b["instruction"]]
     tokens, mask = tokenize_instructions(tokenizer, instructions, max_text_len, truncate)
     obs = Observation(
-        image=b["image"], point_cloud=b["point_cloud"], tactile=b["tactile"], state=b["state"],
+        image=b["image"], wrist_image=b["wrist_image"], point_cloud=b["point_cloud"], tactile=b["tactile"], state=b["state"],
         text_tokens=tokens, text_mask=mask, intrinsics=b["intrinsics"], extrinsics=b["extrinsics"],
-        fingertip_pos=b["fingertip_pos"], image_present=b["image_present"],
+        fingertip_pos=b["fingertip_pos"], image_present=b["image_present"], wrist_image_present=b["wrist_image_present"],
         point_cloud_present=b["point_cloud_present"], tactile_present=b["tactile_present"],
         state_present=b["state_present"],
     )

@@ -40,6 +40,7 @@ class SampleOptions:
     point_cloud: PointCloudConfig = PointCloudConfig()
     foreground: ForegroundConfig = ForegroundConfig()
     state_dim: Optional[int] = None  # the model's state width (None: num_arms * 7)
+    wrist_image: bool = False  # the model reads the wrist camera (else a 1x1 absent placeholder)
 
     def __post_init__(self):
         if self.stage not in STAGES:
@@ -91,6 +92,12 @@ def episode_samples(ep: Episode, stats: Optional[DatasetStatistics], opts: Sampl
     h, w = ep.image.shape[1:3]
     out["image"] = ep.image[anchors]
     out["image_present"] = np.ones(s, bool)
+    if opts.wrist_image and ep.wrist_image is not None:
+        out["wrist_image"] = ep.wrist_image[anchors]
+        out["wrist_image_present"] = np.ones(s, bool)
+    else:  # resized to the model's size in the pipeline when the model reads it
+        out["wrist_image"] = np.zeros((s, 1, 1, 3), np.uint8)
+        out["wrist_image_present"] = np.zeros(s, bool)
     if ep.state is not None:
         state = ep.state[anchors]
         if stats is not None and stats.state is not None:
@@ -190,7 +197,7 @@ class _CloudCache:
 
 def sample_keys(stage: str):
     """The keys of ``episode_samples`` for a stage, in a fixed order."""
-    keys = ["image", "image_present", "state", "state_present", "intrinsics", "extrinsics", "fingertip_pos",
+    keys = ["image", "image_present", "wrist_image", "wrist_image_present", "state", "state_present", "intrinsics", "extrinsics", "fingertip_pos",
             "point_cloud", "point_cloud_present", "tactile", "tactile_present", "actions", "action_mask"]
     if stage == "post":
         keys += ["future_image", "future_foreground", "future_point_cloud", "future_tactile", "future_present"]

@@ -33,7 +33,8 @@ class Episode:
     joint_vel: f32[T, J] arm joints (the keyframe 'stopped' rule); gripper: f32[T, A] the
     gripper signal for keyframes and keyframe-action targets; fingertip_pos: f32[T, A, 3];
     intrinsics: f32[T, 3, 3]; extrinsics: f32[T, 4, 4] world -> camera; object_pose: f32[T, O*7]
-    the rig's privileged object poses (xyz + quaternion each).
+    the rig's privileged object poses (xyz + quaternion each); wrist_image: u8[T, H', W', 3] the
+    camera on arm 0's hand (read only for a policy that uses it).
     """
 
     dataset: str
@@ -52,6 +53,7 @@ class Episode:
     intrinsics: Optional[np.ndarray] = None
     extrinsics: Optional[np.ndarray] = None
     object_pose: Optional[np.ndarray] = None
+    wrist_image: Optional[np.ndarray] = None
 
     @property
     def length(self) -> int:
@@ -159,6 +161,8 @@ def standardize_rig(raw: Mapping[str, Any], spec: DatasetSpec) -> Episode:
         extrinsics=r.get("observation/extrinsics", (4, 4), dtype=np.float32, finite=True),
         object_pose=(r.get("observation/object_pose", (None,), dtype=np.float32, finite=True)
                      if r.has("observation/object_pose") else None),
+        wrist_image=(r.get("observation/wrist_image", (None, None, 3), dtype=np.uint8)
+                     if r.has("observation/wrist_image") else None),
     )
 
 
@@ -244,14 +248,15 @@ def quat_to_euler_xyz(quat: np.ndarray) -> np.ndarray:
     return np.stack([roll, pitch, yaw], axis=-1).astype(np.float32)
 
 
-def step_keys(spec: DatasetSpec) -> tuple:
+def step_keys(spec: DatasetSpec, *, wrist_image: bool = False) -> tuple:
     """The step keys a dataset kind reads; the reader drops (and never decodes) the rest.
 
-    The rig's wrist camera is not read: only the third-person view feeds the model.
+    The rig's wrist camera is read only with ``wrist_image`` (a policy that uses it); other
+    datasets' wrist views are not read.
     """
     if spec.kind == "mla_rig":
         obs = ("image", "depth", "point_cloud", "tactile", "state", "joint_vel", "fingertip_pos",
-               "intrinsics", "extrinsics", "object_pose")
+               "intrinsics", "extrinsics", "object_pose") + (("wrist_image",) if wrist_image else ())
         return tuple(f"observation/{k}" for k in obs) + ("action", "language_instruction")
     keys = [f"observation/{spec.image_key}"] if spec.image_key else []
     if spec.kind == "bridge":

@@ -174,7 +174,8 @@ def load_samples(ckpt: PostCheckpoint, data_dir, num_samples: int, *, split: str
     it = data_lib.make_dataset(
         dcfg, split=split, batch_size=1, seed=0, text_tokenizer=tok, image_size=model.image_size,
         num_points=model.num_points, num_arms=model.num_arms, action_horizon=model.action_horizon,
-        stage="post", process_index=0, process_count=1, statistics=stats, shuffle=False, repeat=False)
+        state_dim=model.state_dim, wrist_image="wrist_image" in model.modalities, stage="post",
+        process_index=0, process_count=1, statistics=stats, shuffle=False, repeat=False)
     rows = []
     for b in it:
         if bool(np.asarray(b.future.present)[0]):

@@ -120,7 +120,8 @@ def rig_to_model_observation(
     """Batched rig observation (leading axis B) -> the model's ``Observation``.
 
     Mirrors the data pipeline's treatment of the rig's RLDS steps: image / 255 resized to the
-    model's size (intrinsics rescaled with it), the 1024-point cloud reduced by FPS to the
+    model's size (intrinsics rescaled with it), the wrist image likewise when the policy reads it
+    (the environment must render it: ``RigEnv(wrist_camera=True)``), the 1024-point cloud reduced by FPS to the
     model's ``num_points``, state normalized by the dataset's state bounds (gripper kept),
     tactile in newtons as stored. text_tokens: i32[B, L], text_mask: bool[B, L].
     ``inputs``: the modalities the policy was trained on (its training config's ``inputs``;
@@ -136,6 +137,12 @@ def rig_to_model_observation(
     if (h, w) != (size, size):
         image = jax.image.resize(image, (b, size, size, 3), "bilinear")
         intrinsics = jax.vmap(lambda k: _resize_intrinsics(k, (h, w), (size, size)))(intrinsics)
+    if "wrist_image" in config.modalities:
+        wrist = rig.wrist_image.astype(jnp.float32) / 255.0
+        if wrist.shape[1:3] != (size, size):
+            wrist = jax.image.resize(wrist, (b, size, size, 3), "bilinear")
+    else:  # no slots to fill: the absent placeholder
+        wrist = jnp.zeros((b, 1, 1, 3), jnp.float32)
     cloud = rig.point_cloud
     if "point_cloud" not in config.modalities:  # no slots to fill: skip the FPS
         cloud = jnp.zeros((b, config.num_points, 3), jnp.float32)
@@ -147,6 +154,7 @@ def rig_to_model_observation(
     present = lambda name: jnp.full((b,), name in config.modalities, bool)
     obs = Observation(
         image=image,
+        wrist_image=wrist,
         point_cloud=cloud,
         tactile=rig.tactile,
         state=state,
@@ -156,6 +164,7 @@ def rig_to_model_observation(
         extrinsics=rig.extrinsics,
         fingertip_pos=rig.fingertip_pos,
         image_present=present("image"),
+        wrist_image_present=present("wrist_image"),
         point_cloud_present=present("point_cloud") & (rig.num_valid_points > 0),
         tactile_present=present("tactile"),
         state_present=present("state"),

@@ -23,7 +23,10 @@ from mla_jax.model.diffusion import PREDICTION_TYPES, TIMESTEP_SPACINGS
 from mla_jax.model.presets import LlamaConfig, preset
 from mla_jax.types import ACTION_DIM_PER_ARM, STATE_DIM_PER_ARM
 
-MODALITIES = ("point_cloud", "image", "tactile", "state")
+# Every observation token group the policy knows, in sequence order.
+MODALITIES = ("point_cloud", "image", "wrist_image", "tactile", "state")
+# The paper's inputs (the default): the wrist camera is an option (``'wrist_image'``).
+DEFAULT_MODALITIES = ("point_cloud", "image", "tactile", "state")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -54,7 +57,7 @@ class MLAConfig:
     prediction_type: str = "epsilon"
     clip_sample: bool = False
     timestep_spacing: str = "leading"
-    modalities: tuple[str, ...] = MODALITIES
+    modalities: tuple[str, ...] = DEFAULT_MODALITIES
     bos_id: int = 1
 
     def __post_init__(self):
@@ -125,6 +128,11 @@ class MLAConfig:
         return (self.image_size // self.patch_size) ** 2 if "image" in self.modalities else 0
 
     @property
+    def num_wrist_image_tokens(self) -> int:
+        """The wrist camera's patches: the same image size and patch size as the main camera's."""
+        return (self.image_size // self.patch_size) ** 2 if "wrist_image" in self.modalities else 0
+
+    @property
     def num_point_tokens(self) -> int:
         return self.point_stages[-1][0] if "point_cloud" in self.modalities else 0
 
@@ -139,8 +147,8 @@ class MLAConfig:
     @property
     def prefix_len(self) -> int:
         """Tokens before the timestep token: BOS, observations, text, state."""
-        return (1 + self.num_point_tokens + self.num_image_tokens + self.num_tactile_tokens + self.max_text_len
-                + self.num_state_tokens)
+        return (1 + self.num_point_tokens + self.num_image_tokens + self.num_wrist_image_tokens
+                + self.num_tactile_tokens + self.max_text_len + self.num_state_tokens)
 
     @property
     def seq_len(self) -> int:

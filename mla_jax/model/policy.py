@@ -2,13 +2,14 @@
 
 Sequence (static layout, see :func:`token_layout`)::
 
-    [BOS][pc x Tp][img x Ti][tac x A][text x L][state][t][x x H]
+    [BOS][pc x Tp][img x Ti][wrist x Ti][tac x A][text x L][state][t][x x H]
     |<------------------- prefix (P tokens) ----------------->|<- suffix ->|
 
 * Causal attention over the padding mask. A modality listed in ``config.modalities`` but absent
   for a sample (``*_present`` False) keeps its slots, filled with zero tokens and masked out;
   right-padded text tokens are masked out too. Modalities not in ``config.modalities`` have no
-  slots at all.
+  slots at all. The wrist camera (``'wrist_image'``) is off by default; on, it has its own patch
+  embedding (another camera, another projection, as Octo tokenizes each camera separately).
 * RoPE positions count unmasked tokens: ``position = (number of real tokens before it)``. So
   padding and absent modalities leave the positions of everything after them unchanged, and a
   sample's output does not depend on how much padding its batch needed. Training and sampling
@@ -46,9 +47,9 @@ from mla_jax.model import diffusion
 from mla_jax.model.config import MLAConfig
 from mla_jax.model.llama import KVCache, Llama, RMSNorm, init_cache
 from mla_jax.tokenizers import ImageTokenizer, PointCloudTokenizer, StateTokenizer, TactileTokenizer
-from mla_jax.types import TACTILE_DIM_PER_ARM, Observation
+from mla_jax.types import MODALITY_FLAGS, TACTILE_DIM_PER_ARM, Observation
 
-_LAYOUT_ORDER = ("bos", "point_cloud", "image", "tactile", "text", "state", "timestep", "actions")
+_LAYOUT_ORDER = ("bos", "point_cloud", "image", "wrist_image", "tactile", "text", "state", "timestep", "actions")
 _XAVIER = nn.initializers.xavier_uniform()
 _EMBED_INIT = nn.initializers.normal(stddev=0.02)
 
@@ -75,6 +76,7 @@ def token_layout(config: MLAConfig) -> dict[str, tuple[int, int]]:
         "bos": 1,
         "point_cloud": config.num_point_tokens,
         "image": config.num_image_tokens,
+        "wrist_image": config.num_wrist_image_tokens,
         "tactile": config.num_tactile_tokens,
         "text": config.max_text_len,
         "state": config.num_state_tokens,
@@ -99,6 +101,7 @@ def _expected_shapes(config: MLAConfig, b: int) -> dict[str, tuple[tuple[int, ..
     s, a = config.image_size, config.num_arms
     return {
         "image": ((b, s, s, 3), "f"),
+        "wrist_image": ((b, s, s, 3), "f"),
         "point_cloud": ((b, config.num_points, 3), "f"),
         "tactile": ((b, a, TACTILE_DIM_PER_ARM), "f"),
         "state": ((b, config.state_dim), "f"),
@@ -108,6 +111,7 @@ def _expected_shapes(config: MLAConfig, b: int) -> dict[str, tuple[tuple[int, ..
         "extrinsics": ((b, 4, 4), "f"),
         "fingertip_pos": ((b, a, 3), "f"),
         "image_present": ((b,), "b"),
+        "wrist_image_present": ((b,), "b"),
         "point_cloud_present": ((b,), "b"),
         "tactile_present": ((b,), "b"),
         "state_present": ((b,), "b"),
@@ -115,13 +119,8 @@ def _expected_shapes(config: MLAConfig, b: int) -> dict[str, tuple[tuple[int, ..
 
 
 _KIND_NAMES = {"f": "floating", "i": "integer", "b": "bool"}
-# Fields the policy itself reads for each modality; a modality outside config.modalities is not checked.
-_MODALITY_FIELDS = {
-    "image": ("image",),
-    "point_cloud": ("point_cloud",),
-    "tactile": ("tactile",),
-    "state": ("state",),
-}
+# The field each modality's tokenizer reads is named as the modality (types.MODALITY_FLAGS); a
+# modality outside config.modalities is not checked.
 
 
 def _kind_ok(dtype, kind: str) -> bool:
@@ -143,9 +142,8 @@ def validate_observation(observation: Observation, config: MLAConfig, *, check_v
     b = np.shape(observation.image)[0] if np.ndim(observation.image) else None
     if b is None:
         raise ValueError(f"observation.image must have a leading batch axis, got shape {np.shape(observation.image)}")
-    used = {f for m in config.modalities for f in _MODALITY_FIELDS[m]}
     for field, (shape, kind) in _expected_shapes(config, b).items():
-        if field in {f for fs in _MODALITY_FIELDS.values() for f in fs} and field not in used:
+        if field in MODALITY_FLAGS and field not in config.modalities:
             continue
         value = getattr(observation, field)
         found_shape, found_dtype = tuple(np.shape(value)), jnp.result_type(value)
@@ -155,10 +153,8 @@ def validate_observation(observation: Observation, config: MLAConfig, *, check_v
             raise ValueError(f"observation.{field}: expected a {_KIND_NAMES[kind]} dtype, found {found_dtype}")
     if not check_values:
         return
-    presence = {"image": "image_present", "point_cloud": "point_cloud_present",
-                "tactile": "tactile_present", "state": "state_present"}
     for modality in config.modalities:
-        field, present = modality, getattr(observation, presence[modality])
+        field, present = modality, getattr(observation, MODALITY_FLAGS[modality])
         value = getattr(observation, field)
         if not (_is_concrete(value) and _is_concrete(present)):
             continue
@@ -284,6 +280,8 @@ class MLAPolicy(nn.Module):
                                                        widths=cfg.point_widths, dtype=dt, param_dtype=pdt)
         if "image" in cfg.modalities:
             self.image_tokenizer = ImageTokenizer(d, cfg.patch_size, dtype=dt, param_dtype=pdt)
+        if "wrist_image" in cfg.modalities:
+            self.wrist_image_tokenizer = ImageTokenizer(d, cfg.patch_size, dtype=dt, param_dtype=pdt)
         if "tactile" in cfg.modalities:
             self.tactile_tokenizer = TactileTokenizer(d, dtype=dt, param_dtype=pdt)
         if "state" in cfg.modalities:
@@ -316,6 +314,10 @@ class MLAPolicy(nn.Module):
         if "image" in cfg.modalities:
             present = obs.image_present
             tokens = self.image_tokenizer(_masked(obs.image.astype(jnp.float32), present))
+            add(_masked(tokens, present), jnp.broadcast_to(present[:, None], tokens.shape[:2]))
+        if "wrist_image" in cfg.modalities:
+            present = obs.wrist_image_present
+            tokens = self.wrist_image_tokenizer(_masked(obs.wrist_image.astype(jnp.float32), present))
             add(_masked(tokens, present), jnp.broadcast_to(present[:, None], tokens.shape[:2]))
         if "tactile" in cfg.modalities:
             present = obs.tactile_present
@@ -521,6 +523,7 @@ def dummy_observation(config: MLAConfig, batch_size: int = 1) -> Observation:
     ones = jnp.ones((b,), bool)
     return Observation(
         image=jnp.zeros((b, config.image_size, config.image_size, 3), jnp.float32),
+        wrist_image=jnp.zeros((b, config.image_size, config.image_size, 3), jnp.float32),
         point_cloud=jnp.zeros((b, config.num_points, 3), jnp.float32),
         tactile=jnp.zeros((b, a, TACTILE_DIM_PER_ARM), jnp.float32),
         state=jnp.zeros((b, config.state_dim), jnp.float32),
@@ -529,7 +532,7 @@ def dummy_observation(config: MLAConfig, batch_size: int = 1) -> Observation:
         intrinsics=jnp.broadcast_to(jnp.eye(3, dtype=jnp.float32), (b, 3, 3)),
         extrinsics=jnp.broadcast_to(jnp.eye(4, dtype=jnp.float32), (b, 4, 4)),
         fingertip_pos=jnp.zeros((b, a, 3), jnp.float32),
-        image_present=ones, point_cloud_present=ones, tactile_present=ones, state_present=ones,
+        image_present=ones, wrist_image_present=ones, point_cloud_present=ones, tactile_present=ones, state_present=ones,
     )
 
 
@@ -540,6 +543,7 @@ def random_observation(config: MLAConfig, batch_size: int = 1, seed: int = 0) ->
     obs = dummy_observation(config, batch_size)
     return obs.replace(
         image=jnp.asarray(rng.uniform(size=obs.image.shape), jnp.float32),
+        wrist_image=jnp.asarray(rng.uniform(size=obs.wrist_image.shape), jnp.float32),
         point_cloud=jnp.asarray(rng.uniform(-0.5, 0.5, size=obs.point_cloud.shape), jnp.float32),
         tactile=jnp.asarray(rng.normal(size=obs.tactile.shape), jnp.float32),
         state=jnp.asarray(rng.uniform(-1, 1, size=obs.state.shape), jnp.float32),

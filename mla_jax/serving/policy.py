@@ -19,7 +19,8 @@ key                            shape / dtype       when
 ``observation/object_pose``    f32[7 O]            privileged checkpoints (object xyz + quaternion)
 ``prompt``                     str                 always (the instruction)
 ``observation/num_valid_points``  int              optional: real points before padding (default N)
-``observation/wrist_image``    u8[H, W, 3]         accepted and ignored (LIBERO-style clients)
+``observation/wrist_image``    u8[H, W, 3]         wrist-camera policies (any H, W; resized); others
+                                                   accept and ignore it (LIBERO-style clients)
 =============================  ==================  ==============================================
 
 Arrays of another float dtype are cast to f32; wrong shapes, non-finite values, missing keys and
@@ -114,6 +115,8 @@ class ServedPolicy:
                  "prompt": FieldSpec("prompt", (), "str")}
         if "image" in used:
             specs["observation/image"] = FieldSpec("observation/image", (None, None, 3), "u8")
+        if "wrist_image" in used:
+            specs["observation/wrist_image"] = FieldSpec("observation/wrist_image", (None, None, 3), "u8")
         if "point_cloud" in used:
             specs["observation/point_cloud"] = FieldSpec("observation/point_cloud", (None, 3), "f")
         if "tactile" in used:
@@ -132,7 +135,7 @@ class ServedPolicy:
             "inputs": list(self.inputs),
             "observation": {k: s.describe() for k, s in self.specs.items()},
             "optional": list(OPTIONAL_KEYS),
-            "ignored": list(IGNORED_KEYS),
+            "ignored": [k for k in IGNORED_KEYS if k not in self.specs],
             "action": {"shape": [self.config.action_horizon, self.config.action_dim], "dtype": "float32",
                        "layout": "per arm: end-effector delta xyz (m), delta Euler xyz (rad), gripper "
                                  "(1 closed, 0 open); one action per control step",
@@ -202,7 +205,7 @@ class ServedPolicy:
         cloud = field("observation/point_cloud", (self.config.num_points, 3))
         objects = field("observation/object_pose", (0,))
         rig = RigObservation(
-            image=image, wrist_image=np.zeros((size, 1, 1, 3), np.uint8), depth=np.zeros((size, 1, 1), np.float32),
+            image=image, wrist_image=field("observation/wrist_image", (1, 1, 3), np.uint8), depth=np.zeros((size, 1, 1), np.float32),
             point_cloud=cloud, num_valid_points=np.array([r["observation/num_valid_points"] for r in padded], np.int32),
             tactile=field("observation/tactile", (a, TACTILE_DIM_PER_ARM)), state=field("observation/state", ()),
             joint_pos=np.zeros((size, 1), np.float32), joint_vel=np.zeros((size, 1), np.float32),
@@ -239,7 +242,7 @@ class ServedPolicy:
         for key, spec in self.specs.items():
             if spec.dtype == "str":
                 request[key] = "press the stamp onto the paper"
-            elif key == "observation/image":
+            elif key in ("observation/image", "observation/wrist_image"):
                 request[key] = rng.integers(0, 256, (cfg.image_size, cfg.image_size, 3), dtype=np.uint8)
             elif key == "observation/point_cloud":
                 request[key] = rng.uniform(-0.3, 0.3, (cfg.num_points, 3)).astype(np.float32)
@@ -258,4 +261,5 @@ class ServedPolicy:
 
 def shape_key(request: dict) -> tuple:
     """Requests with equal keys can share one batch (same compiled program)."""
-    return tuple(np.shape(request[k]) for k in ("observation/image", "observation/point_cloud") if k in request)
+    return tuple(np.shape(request[k]) for k in ("observation/image", "observation/wrist_image",
+                                                "observation/point_cloud") if k in request)

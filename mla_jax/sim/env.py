@@ -70,7 +70,11 @@ class Trajectory:
 
 
 class RigEnv:
-    """A task's scene compiled for MJX, with pure ``reset``/``step``/``observe``."""
+    """A task's scene compiled for MJX, with pure ``reset``/``step``/``observe``.
+
+    ``wrist_camera`` adds (True) or drops (False) the camera on arm 0's hand whatever the task
+    says (None: the task's ``wrist_camera``); a policy that reads ``wrist_image`` needs it on.
+    """
 
     def __init__(
         self,
@@ -82,6 +86,7 @@ class RigEnv:
         tactile_noise_std: float = 0.0,
         tactile_window: int = 4,
         workspace: camera_lib.Workspace = camera_lib.Workspace(),
+        wrist_camera: Optional[bool] = None,
     ):
         for attr in ("name", "num_arms", "instruction", "episode_length", "objects", "init"):
             if not hasattr(task, attr):
@@ -96,7 +101,7 @@ class RigEnv:
             task.num_arms,
             task.objects,
             getattr(task, "camera", camera_lib.CameraSpec()),
-            wrist_camera=getattr(task, "wrist_camera", False),
+            wrist_camera=getattr(task, "wrist_camera", False) if wrist_camera is None else wrist_camera,
             physics=physics,
             extra_xml=getattr(task, "extra_xml", ""),
         )

@@ -92,12 +92,14 @@ def split_episodes(traj, done_phase: int, seeds: np.ndarray, task, *, wrist: boo
 
 def generate_demos(task_name: str, num_episodes: int, out_dir, *, batch_size: int = 16, seed: int = 0,
                    max_attempts: Optional[int] = None, overwrite: bool = False, progress: bool = True,
-                   num_points: int = 1024, action_noise: tuple[float, float] = (0.0, 0.0)) -> dict:
+                   num_points: int = 1024, action_noise: tuple[float, float] = (0.0, 0.0),
+                   wrist_camera: Optional[bool] = None) -> dict:
     """Rolls the expert until ``num_episodes`` successes (or ``max_attempts`` episodes) and writes them.
 
     ``action_noise``: (metres, radians) of Gaussian noise on the actions the expert executes while
     its clean actions are recorded (``experts.ActionNoise``; recovery demonstrations), kept in the
-    dataset's metadata as ``action_noise``.
+    dataset's metadata as ``action_noise``. ``wrist_camera``: record the camera on arm 0's hand
+    (``wrist_image``) whatever the task says (None: the task's choice; metadata ``wrist_image_present``).
 
     Returns a summary dict (``path``, ``num_episodes``, ``num_attempted``, ``num_failed``,
     ``success_rate``, ``seconds``). Raises ``RuntimeError`` if no episode succeeds.
@@ -113,11 +115,11 @@ def generate_demos(task_name: str, num_episodes: int, out_dir, *, batch_size: in
         raise ValueError(f"num_episodes and batch_size must be positive, got {num_episodes}, {batch_size}")
     max_attempts = max_attempts if max_attempts is not None else 2 * num_episodes + 2 * batch_size
     task = get_task(task_name)
-    env = env_lib.make_env(task, num_points=num_points)
+    env = env_lib.make_env(task, num_points=num_points, wrist_camera=wrist_camera)
     expert = experts.make_expert(env)
     noise = experts.ActionNoise(*action_noise)
     run = experts.make_expert_rollout(env, expert, task.episode_length, observe=True, action_noise=noise)
-    wrist = bool(getattr(task, "wrist_camera", False))
+    wrist = len(env.scene.cameras) > 1
     cam = env.scene.main_camera
     counts = {"attempted": 0, "failed": 0, "kept": 0}
     t0 = time.time()
@@ -196,6 +198,9 @@ def main(argv=None) -> int:
     parser.add_argument("--action-noise", type=float, nargs=2, default=(0.0, 0.0), metavar=("METRES", "RADIANS"),
                         help="Gaussian noise on the executed actions, position per axis and rotation per angle; "
                              "the clean expert actions are recorded (recovery demonstrations, DART)")
+    parser.add_argument("--wrist-camera", action="store_true",
+                        help="also record the camera on arm 0's hand (observation/wrist_image), for policies "
+                             "that read it (config.model.modalities with 'wrist_image')")
     parser.add_argument("--overwrite", action="store_true")
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
@@ -205,7 +210,7 @@ def main(argv=None) -> int:
     summary = generate_demos(
         args.task, args.episodes, args.out, batch_size=args.batch, seed=args.seed, max_attempts=args.max_attempts,
         overwrite=args.overwrite, progress=not args.no_progress, num_points=args.num_points,
-        action_noise=tuple(args.action_noise),
+        action_noise=tuple(args.action_noise), wrist_camera=True if args.wrist_camera else None,
     )
     print(
         f"wrote {summary['num_episodes']} episodes to {summary['path']} "

@@ -88,6 +88,9 @@ def augment_observation(rng: jax.Array, obs: Observation, config: AugmentConfig)
     if config.image_shift > 0:
         changes["image"], changes["intrinsics"] = shift_images(k_img, obs.image, obs.intrinsics,
                                                                int(config.image_shift))
+        if obs.wrist_image.shape[1] > 1:  # not the absent placeholder; its own shift (another camera)
+            changes["wrist_image"], _ = shift_images(jax.random.fold_in(k_img, 1), obs.wrist_image, obs.intrinsics,
+                                                     int(config.image_shift))
     if config.point_jitter > 0:
         noise = config.point_jitter * jax.random.normal(k_pc, obs.point_cloud.shape, obs.point_cloud.dtype)
         changes["point_cloud"] = obs.point_cloud + noise

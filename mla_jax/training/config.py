@@ -17,13 +17,15 @@ import ml_collections
 from mla_jax.errors import ConfigError
 from mla_jax.training.augment import AugmentConfig
 
-from mla_jax.model.config import MLAConfig, mla_config
+from mla_jax.model.config import MODALITIES, MLAConfig, mla_config
 
 STAGES = ("pretrain", "sft", "post")
+# The wrist camera is fed wherever the main camera is (it takes effect only in a model whose
+# config.model.modalities lists it).
 STAGE_INPUTS = {
-    "pretrain": ("image", "state"),
-    "sft": ("image", "point_cloud", "tactile", "state"),
-    "post": ("image", "point_cloud", "tactile", "state"),
+    "pretrain": ("image", "wrist_image", "state"),
+    "sft": ("image", "wrist_image", "point_cloud", "tactile", "state"),
+    "post": ("image", "wrist_image", "point_cloud", "tactile", "state"),
 }
 
 
@@ -53,8 +55,10 @@ def default_config(stage: str) -> ml_collections.ConfigDict:
     c.model.action_horizon = 1
     c.model.state_dim = 0  # 0: 7 per arm; privileged policies add 7 per task object
     c.model.max_text_len = 0  # instruction slots in the sequence; 0: the preset's
-    # token groups in the sequence; () keeps all four. Unlike `inputs` (which masks a fed-nothing
-    # modality but keeps its slots) this removes the slots and their tokenizer.
+    # token groups in the sequence; () keeps the paper's four (point_cloud, image, tactile, state);
+    # add 'wrist_image' for the camera on the hand (make_demos --wrist-camera records it). Unlike
+    # `inputs` (which masks a fed-nothing modality but keeps its slots) this removes the slots and
+    # their tokenizer.
     c.model.modalities = ()
     c.model.feature_block = 0  # 0: the preset's contrastive block
     # What the denoiser outputs: 'epsilon' (the paper's), 'sample' (the clean chunk; far more precise
@@ -181,9 +185,9 @@ def validate(config: ml_collections.ConfigDict) -> None:
     """Raises ValueError naming the offending key for settings that cannot work together."""
     if config.stage not in STAGES:
         raise ConfigError(f"config.stage={config.stage!r}; choose one of {STAGES}")
-    unknown = [i for i in config.inputs if i not in STAGE_INPUTS["sft"]]
+    unknown = [i for i in config.inputs if i not in MODALITIES]
     if unknown:
-        raise ConfigError(f"config.inputs has unknown modalities {unknown}")
+        raise ConfigError(f"config.inputs has unknown modalities {unknown}; known: {MODALITIES}")
     if config.loss.diffusion_repeats < 1:
         raise ConfigError(f"config.loss.diffusion_repeats must be >= 1, got {config.loss.diffusion_repeats}")
     if not isinstance(config.loss.get("shared_prefix", True), bool):

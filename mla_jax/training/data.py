@@ -38,6 +38,7 @@ def synthetic_batch(model: MLAConfig, batch_size: int, seed: int, index: int, *,
     lengths = rng.integers(1, text_len + 1, b)
     obs = Observation(
         image=rng.uniform(0, 1, (b, s, s, 3)).astype(f32),
+        wrist_image=rng.uniform(0, 1, (b, s, s, 3)).astype(f32),
         point_cloud=points,
         tactile=rng.normal(0, 1, (b, a, TACTILE_DIM_PER_ARM)).astype(f32),
         state=rng.uniform(-1, 1, (b, model.state_dim)).astype(f32),
@@ -46,7 +47,7 @@ def synthetic_batch(model: MLAConfig, batch_size: int, seed: int, index: int, *,
         intrinsics=np.broadcast_to(k, (b, 3, 3)).copy(),
         extrinsics=np.broadcast_to(e, (b, 4, 4)).copy(),
         fingertip_pos=rng.uniform(-0.3, 0.3, (b, a, 3)).astype(f32),
-        image_present=np.ones(b, bool), point_cloud_present=np.ones(b, bool),
+        image_present=np.ones(b, bool), wrist_image_present=np.ones(b, bool), point_cloud_present=np.ones(b, bool),
         tactile_present=np.ones(b, bool), state_present=np.ones(b, bool),
     )
     targets = None
@@ -227,7 +228,8 @@ def make_source(config, model: MLAConfig, *, start: int = 0, batch_size: Optiona
     it = iter(data_lib.make_dataset(
         dcfg, split="train", batch_size=per_process, seed=int(config.seed), text_tokenizer=tok,
         image_size=model.image_size, num_points=model.num_points, num_arms=model.num_arms,
-        action_horizon=model.action_horizon, state_dim=model.state_dim, stage=config.stage, process_index=process_index,
+        action_horizon=model.action_horizon, state_dim=model.state_dim,
+        wrist_image="wrist_image" in model.modalities, stage=config.stage, process_index=process_index,
         process_count=process_count, statistics=stats))
     # Deterministic skip: the pipeline is seeded, so dropping `start` batches reproduces the
     # position an interrupted run had reached.
