@@ -21,7 +21,7 @@ from mla_jax.data import mixtures, reader
 from mla_jax.data import standardize as std
 from mla_jax.data.config import DataConfig, DatasetConfig
 from mla_jax.data.errors import DataError
-from mla_jax.data.normalization import (MIN_RANGE, STATE_MARGIN, Bounds, DatasetStatistics, cache_key, dataset_fingerprint,
+from mla_jax.data.normalization import (MIN_RANGE, STATE_MARGIN, Bounds, DatasetStatistics, cache_key,
                                         default_cache_dir, load_stats, read_cached, write_cached)
 from mla_jax.data.registry import get_spec
 from mla_jax.data.samples import STAGES, SampleOptions, anchors_and_actions, episode_samples, sample_keys
@@ -81,7 +81,7 @@ def dataset_statistics(
 
     Computed over the whole ``split`` (all processes agree) and cached as JSON under
     ``config.stats_cache_dir``, keyed by dataset path, TFDS version, transform config and the
-    dataset files' fingerprint (``normalization.dataset_fingerprint``: a dataset regenerated at
+    dataset files' fingerprint (``reader.dataset_fingerprint``: a dataset regenerated at
     the same path is recomputed).
     """
     if config.statistics_file:
@@ -92,7 +92,7 @@ def dataset_statistics(
     for ds_cfg in config.datasets:
         builder = reader.open_builder(ds_cfg.path, ds_cfg.name)
         key = cache_key(ds_cfg.path, str(builder.info.version), {"split": split, **_stats_transform(config, ds_cfg)},
-                        fingerprint=dataset_fingerprint(ds_cfg.path))
+                        fingerprint=reader.dataset_fingerprint(ds_cfg.path))  # TFDS or LeRobot files
         cached = None if recompute else read_cached(cache_dir, ds_cfg.name, key)
         if cached is None:
             cached = _compute_statistics(config, ds_cfg, builder, split, key)
@@ -121,12 +121,13 @@ def _compute_statistics(config, ds_cfg, builder, split, key) -> DatasetStatistic
     opts = SampleOptions(stage="pretrain", image_size=1, num_points=1, num_arms=2, action_horizon=1,
                          action_source=source, anchors=anchors, rotation=config.rotation,
                          keyframes=resolve_keyframes(config, ds_cfg))
-    ds = reader.episode_dataset(builder, split, keys=std.step_keys(spec), seed=0, shuffle=False)
+    failures: List[DataError] = []  # a LeRobot episode's load error, raised inside tf.data (reader.episode_dataset)
+    ds = reader.episode_dataset(builder, split, keys=std.step_keys(spec), seed=0, shuffle=False, errors=failures)
     acts: List[np.ndarray] = []
     states: List[np.ndarray] = []
     episodes = 0
     skipped = 0
-    for raw in reader.numpy_episodes(ds, dataset=ds_cfg.name):
+    for raw in reader.numpy_episodes(ds, dataset=ds_cfg.name, errors=failures):
         try:
             ep = _standardize(raw, ds_cfg.name, spec, config.privileged_state)
         except DataError as e:
@@ -235,7 +236,7 @@ def make_dataset(
             builder, reader.shard_split(split, process_index, process_count),
             keys=std.step_keys(spec, wrist_image=wrist_image),
             seed=seed + 7919 * i, shuffle=shuffle and not cache, episode_shuffle_buffer=config.episode_shuffle_buffer,
-            repeat=repeat and not cache)
+            repeat=repeat and not cache, errors=errors)  # errors: a LeRobot episode's load error
         per_episode = _episodes_to_samples(episodes, ds_cfg.name, spec, statistics[ds_cfg.name], opts, errors,
                                            config.privileged_state, config.skip_bad_episodes)
         if cache:

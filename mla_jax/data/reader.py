@@ -4,6 +4,10 @@ Each episode becomes one ``tf.data`` element whose steps are stacked along a lea
 with only the step keys the dataset kind reads (others are dropped before decoding). TFDS
 stores an episode's steps stacked, so all steps of one episode share a shape; a feature left
 open-shaped by the dataset can still differ between episodes, which standardization checks.
+
+A LeRobot dataset root (one with ``meta/info.json``) is read the same way through
+``mla_jax.data.lerobot_reader`` (``open_builder``, ``episode_dataset``, ``dataset_fingerprint``
+dispatch to it; see ``mla_jax.data.lerobot``).
 """
 from __future__ import annotations
 
@@ -15,6 +19,7 @@ from typing import Iterable, Optional
 import tensorflow as tf
 import tensorflow_datasets as tfds
 
+from mla_jax.data import lerobot_format
 from mla_jax.data.errors import DataError
 
 _MAX_STEPS = 1 << 20
@@ -32,8 +37,18 @@ def quiet_tensorflow() -> None:
 
 
 def open_builder(path: str, dataset: str):
-    """``tfds.builder_from_directory`` with an error naming the dataset and the directory."""
+    """``tfds.builder_from_directory`` with an error naming the dataset and the directory.
+
+    A LeRobot dataset root opens as a ``lerobot_reader.LeRobotDataset`` (its files checked),
+    mapped by the registry entry of ``dataset``.
+    """
     p = pathlib.Path(path)
+    if lerobot_format.is_lerobot_dir(p) or ((p / "meta").is_dir() and not (p / "dataset_info.json").exists()):
+        # hook: LeRobot datasets (mla_jax.data.lerobot); a meta/ folder without info.json is reported as such
+        from mla_jax.data.lerobot_reader import LeRobotDataset
+        from mla_jax.data.registry import get_spec
+
+        return LeRobotDataset(p, dataset, get_spec(dataset))
     if not (p / "dataset_info.json").exists():
         raise DataError(f"no TFDS dataset at {path} (dataset_info.json missing)", dataset=dataset)
     check_shards(p, dataset)
@@ -72,6 +87,18 @@ def check_shards(path, dataset: str) -> None:
                                 dataset=dataset)
 
 
+def dataset_fingerprint(path) -> str:
+    """The statistics cache's hash of a dataset's files: ``normalization.dataset_fingerprint`` for a
+    TFDS directory, ``lerobot_reader.fingerprint`` (every file under the root) for a LeRobot one."""
+    if lerobot_format.is_lerobot_dir(path):  # hook: LeRobot datasets keep their files in subfolders
+        from mla_jax.data.lerobot_reader import fingerprint
+
+        return fingerprint(path)
+    from mla_jax.data.normalization import dataset_fingerprint as tfds_fingerprint
+
+    return tfds_fingerprint(path)
+
+
 def shard_split(split: str, process_index: int, process_count: int) -> str:
     """This process's disjoint share of ``split`` (even split by episodes, remainder spread)."""
     if process_count < 1 or not 0 <= process_index < process_count:
@@ -90,6 +117,7 @@ def episode_dataset(
     shuffle: bool,
     episode_shuffle_buffer: int = 64,
     repeat: bool = False,
+    errors: Optional[list] = None,
 ) -> tf.data.Dataset:
     """Episodes as ``{'steps': {...stacked}, 'episode_metadata', 'episode_id'}``.
 
@@ -99,8 +127,13 @@ def episode_dataset(
         here and reported by standardization.
       seed: file and episode shuffling seed; shuffle: shuffle episodes (training).
       repeat: cycle forever (each pass reshuffled deterministically from the seed).
+      errors: LeRobot datasets only: the ``DataError`` of an episode that fails to load is appended
+        here before ``tf.data`` turns it into an ``OpError`` (callers re-raise it as is).
     """
     keys = tuple(keys)
+    if _is_lerobot(builder):  # hook: LeRobot datasets (mla_jax.data.lerobot_reader)
+        return builder.episode_dataset(split, keys=keys, seed=seed, shuffle=shuffle,
+                                       episode_shuffle_buffer=episode_shuffle_buffer, repeat=repeat, errors=errors)
     step_features = builder.info.features["steps"].feature
     decoders = {"steps": _skip_unused(step_features, keys)}
     # Ordered datasets (the rig writes with disable_shuffling) may still be read shuffled here.
@@ -129,6 +162,12 @@ def episode_dataset(
     # flat_map over the nested steps dataset, not get_single_element inside a parallel map:
     # the latter blocks inter-op threads on the nested pipeline and can starve a small pool.
     return ds.flat_map(stack)
+
+
+def _is_lerobot(builder) -> bool:
+    from mla_jax.data.lerobot_reader import LeRobotDataset
+
+    return isinstance(builder, LeRobotDataset)
 
 
 def _skip_unused(features, keys):
@@ -161,11 +200,13 @@ def _put(tree: dict, key: str, value) -> None:
     tree[parts[-1]] = value
 
 
-def numpy_episodes(ds: tf.data.Dataset, limit: Optional[int] = None, *, dataset: str = "?"):
+def numpy_episodes(ds: tf.data.Dataset, limit: Optional[int] = None, *, dataset: str = "?",
+                   errors: Optional[list] = None):
     """Iterates an ``episode_dataset`` as numpy dicts (episode_id decoded to str).
 
     Damaged records (TFRecord checksum or length errors) raise a :class:`DataError` naming
-    ``dataset`` and how many episodes had been read; nothing after them is read.
+    ``dataset`` and how many episodes had been read; nothing after them is read. ``errors``: the
+    list given to ``episode_dataset``; a ``DataError`` found there is re-raised as is.
     """
     it = ds.as_numpy_iterator()
     i = 0
@@ -174,7 +215,11 @@ def numpy_episodes(ds: tf.data.Dataset, limit: Optional[int] = None, *, dataset:
             ep = next(it)
         except StopIteration:
             return
-        except tf.errors.DataLossError as error:
+        except tf.errors.OpError as error:
+            if errors:  # hook: a LeRobot episode's DataError, raised inside tf.data
+                raise errors[0] from None
+            if not isinstance(error, tf.errors.DataLossError):
+                raise
             raise DataError(f"corrupted TFRecord data after {i} episode(s): "
                             f"{op_message(error)}", dataset=dataset) from None
         ep["episode_id"] = ep["episode_id"].decode() if isinstance(ep["episode_id"], bytes) else str(ep["episode_id"])

@@ -12,6 +12,13 @@ Layouts (``state_layout`` / ``action_layout``):
 * 'eef_pos_quat': xyz (3), quaternion (4, ``quat_order``), gripper (1); rpy derived on read.
 * 'eef_delta_euler': per arm delta xyz, delta rpy, gripper: our action schema as is.
 * 'joint' / 'none': no end-effector state; the pretraining stage marks state absent.
+
+LeRobot datasets (read from a local root with ``meta/info.json``; ``mla_jax.data.lerobot``): the
+rig's export keeps its ``mla_rig_<task>`` name and spec; a third-party one is named
+``lerobot_<name>`` and described by ``lerobot_spec`` in LeRobot's feature names (an entry in
+``_LEROBOT_TABLE``; a ``lerobot_*`` name without one gets the generic layout: main camera
+``observation.images.front``, no wrist camera, ``observation.state`` 'eef_pos_euler',
+``action`` 'eef_delta_euler').
 """
 from __future__ import annotations
 
@@ -157,19 +164,61 @@ _TABLE = (
          state=("state",), state_layout="none", hz=10.0),
 )
 
-REGISTRY = {spec.name: spec for spec in _TABLE}
+LEROBOT_PREFIX = "lerobot_"
+_OBS = "observation."
+
+
+def lerobot_spec(name: str, *, image: str = "observation.images.front", wrist: Optional[str] = None,
+                 state: Optional[str] = "observation.state", state_layout: str = "eef_pos_euler",
+                 action: str = "action", action_layout: str = "eef_delta_euler", quat_order: str = "xyzw",
+                 hz: Optional[float] = None, notes: str = "", **kw) -> DatasetSpec:
+    """The spec of a third-party LeRobot dataset, from its LeRobot feature names.
+
+    image / wrist: camera features ('observation.images.<cam>', video or embedded image); state:
+    the state vector feature (None: no state) in ``state_layout``; action: 'action' (or
+    'action.<part>') in ``action_layout``. The task text of each frame (LeRobot's ``task``) is
+    the language instruction. The reader maps feature 'observation.<k>' to step key
+    'observation/<k>' (``lerobot_format.feature_name``), so the spec reads as an OXE one
+    (kind 'oxe': one arm, 7-D EEF delta actions; wrist views are not read, as for OXE).
+    """
+    def obs(feature: Optional[str], what: str) -> Optional[str]:
+        if feature is None:
+            return None
+        if not feature.startswith(_OBS):
+            raise ValueError(f"lerobot_spec {name!r}: {what} feature {feature!r} must start with {_OBS!r}")
+        return feature[len(_OBS):]
+
+    if action != "action" and not action.startswith("action."):
+        raise ValueError(f"lerobot_spec {name!r}: action feature {action!r} must be 'action' or 'action.<part>'")
+    return DatasetSpec(
+        name=name, kind=_OXE, image_key=obs(image, "image"), wrist_image_key=obs(wrist, "wrist"),
+        state_keys=(obs(state, "state"),), state_layout=state_layout if state else "none",
+        action_keys=() if action == "action" else (action[len("action."):],), action_layout=action_layout,
+        language_key="language_instruction", quat_order=quat_order, control_hz=hz,
+        notes=notes or "LeRobot dataset (mla_jax.data.lerobot).", **kw)
+
+
+# Third-party LeRobot datasets whose features differ from lerobot_spec's defaults, e.g.
+#   lerobot_spec("lerobot_my_arm", image="observation.images.top", wrist="observation.images.wrist", hz=30.0),
+_LEROBOT_TABLE: Tuple[DatasetSpec, ...] = ()
+
+REGISTRY = {spec.name: spec for spec in _TABLE + _LEROBOT_TABLE}
 
 _RIG_NAME = re.compile(r"^mla_rig_[a-z0-9_]+$")
+_LEROBOT_NAME = re.compile(rf"^{LEROBOT_PREFIX}[a-z0-9_]+$")
 
 
 def get_spec(name: str) -> DatasetSpec:
-    """The spec of a dataset name; ``mla_rig_<task>`` names all map to the rig spec."""
+    """The spec of a dataset name; ``mla_rig_<task>`` names all map to the rig spec, a
+    ``lerobot_<name>`` without a table entry to ``lerobot_spec``'s generic layout."""
     if _RIG_NAME.match(name):
         return dataclasses.replace(RIG_SPEC, name=name)
+    if name not in REGISTRY and _LEROBOT_NAME.match(name):  # hook: generic LeRobot layout
+        return lerobot_spec(name)
     try:
         return REGISTRY[name]
     except KeyError:
         raise UnknownNameError(
-            f"unknown dataset {name!r}: not 'mla_rig_<task>' and not in mla_jax.data.registry "
+            f"unknown dataset {name!r}: not 'mla_rig_<task>', not 'lerobot_<name>' and not in mla_jax.data.registry "
             f"(known: {sorted(REGISTRY)})"
         ) from None

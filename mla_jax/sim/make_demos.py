@@ -1,12 +1,14 @@
-"""Scripted demonstrations of a rig task, written as an RLDS dataset.
+"""Scripted demonstrations of a rig task, written as an RLDS dataset (or LeRobot v3.0).
 
     python -m mla_jax.sim.make_demos --task press_stamp --episodes 100 --out DIR [--batch 16 --seed 0]
+        [--format lerobot]
 
 Runs the task's scripted expert (``mla_jax.sim.experts``) in batches of environments with one
 jitted rollout (``scan`` over control steps of a ``vmap`` over environments, rendering every
 step), keeps the successful episodes, truncated where the expert reached its ``done`` phase,
 drops and counts the failures, and writes ``DIR/mla_rig_<task>/1.0.0`` with
-``mla_jax.sim.rlds_writer``. Episode ``i`` of the run uses the reset key
+``mla_jax.sim.rlds_writer`` (``--format lerobot``: ``DIR/mla_rig_<task>/lerobot`` with
+``mla_jax.data.lerobot_writer``, the same episodes). Episode ``i`` of the run uses the reset key
 ``PRNGKey(seed * 1_000_000 + i)``; that integer is stored as the episode's ``seed``, so any
 demonstration can be regenerated on its own.
 """
@@ -27,6 +29,7 @@ _OBS_KEYS = (
     "joint_pos", "joint_vel", "fingertip_pos", "intrinsics", "extrinsics", "object_pose",
 )
 SEED_STRIDE = 1_000_000
+FORMATS = ("rlds", "lerobot")  # --format: the writer (rlds_writer / data.lerobot_writer), same episodes
 
 
 def episode_seeds(seed: int, start: int, count: int) -> np.ndarray:
@@ -45,6 +48,8 @@ def dataset_seeds(dataset_dir, task: Optional[str] = None) -> np.ndarray:
     from mla_jax.errors import MissingPathError
 
     path = Path(dataset_dir).expanduser()
+    if (path / "meta" / "info.json").is_file():  # hook: a LeRobot export (--format lerobot)
+        return _lerobot_seeds(path, task)
     if not (path / "dataset_info.json").is_file():
         raise MissingPathError(f"{path}: no dataset_info.json (not a TFDS dataset directory)")
     builder = tfds.builder_from_directory(str(path))
@@ -57,6 +62,24 @@ def dataset_seeds(dataset_dir, task: Optional[str] = None) -> np.ndarray:
     ds = builder.as_dataset(split="train", decoders={"steps": tfds.decode.SkipDecoding()})
     ds = ds.map(lambda ep: ep["episode_metadata"]["seed"], num_parallel_calls=tf.data.AUTOTUNE)
     return np.fromiter((int(x) for x in tfds.as_numpy(ds)), np.int64)
+
+
+def _lerobot_seeds(path: Path, task: Optional[str]) -> np.ndarray:
+    """``dataset_seeds`` of a LeRobot export: its episodes table's ``episode_metadata/seed``."""
+    import json
+
+    from mla_jax.data.errors import DataError
+    from mla_jax.data.lerobot_meta import LeRobotMeta
+
+    ds = LeRobotMeta(path, path.parent.name)
+    if not ds.episodes or "seed" not in ds.episodes[0].metadata:
+        raise DataError(f"{path}: its episodes record no episode_metadata/seed (not made by make_demos)",
+                        dataset=ds.dataset)
+    meta = path / "meta" / "mla_rig.json"
+    recorded = json.loads(meta.read_text()).get("task") if meta.is_file() else None
+    if task is not None and recorded != task:
+        raise DataError(f"{path} holds {recorded!r} episodes, not {task!r}'s", dataset=ds.dataset)
+    return np.asarray([int(ep.metadata["seed"]) for ep in ds.episodes], np.int64)
 
 
 def split_episodes(traj, done_phase: int, seeds: np.ndarray, task, *, wrist: bool) -> list:
@@ -93,13 +116,14 @@ def split_episodes(traj, done_phase: int, seeds: np.ndarray, task, *, wrist: boo
 def generate_demos(task_name: str, num_episodes: int, out_dir, *, batch_size: int = 16, seed: int = 0,
                    max_attempts: Optional[int] = None, overwrite: bool = False, progress: bool = True,
                    num_points: int = 1024, action_noise: tuple[float, float] = (0.0, 0.0),
-                   wrist_camera: Optional[bool] = None) -> dict:
+                   wrist_camera: Optional[bool] = None, data_format: str = "rlds") -> dict:
     """Rolls the expert until ``num_episodes`` successes (or ``max_attempts`` episodes) and writes them.
 
     ``action_noise``: (metres, radians) of Gaussian noise on the actions the expert executes while
     its clean actions are recorded (``experts.ActionNoise``; recovery demonstrations), kept in the
     dataset's metadata as ``action_noise``. ``wrist_camera``: record the camera on arm 0's hand
     (``wrist_image``) whatever the task says (None: the task's choice; metadata ``wrist_image_present``).
+    ``data_format``: 'rlds' (``rlds_writer``) or 'lerobot' (LeRobot v3.0, ``data.lerobot_writer``).
 
     Returns a summary dict (``path``, ``num_episodes``, ``num_attempted``, ``num_failed``,
     ``success_rate``, ``seconds``). Raises ``RuntimeError`` if no episode succeeds.
@@ -113,6 +137,12 @@ def generate_demos(task_name: str, num_episodes: int, out_dir, *, batch_size: in
 
     if num_episodes <= 0 or batch_size <= 0:
         raise ValueError(f"num_episodes and batch_size must be positive, got {num_episodes}, {batch_size}")
+    if data_format not in FORMATS:
+        raise ValueError(f"data_format must be one of {FORMATS}, got {data_format!r}")
+    if data_format == "lerobot":  # hook: same episodes and arguments, the LeRobot v3.0 writer
+        from mla_jax.data.lerobot_writer import write_lerobot_dataset as write_dataset
+    else:
+        write_dataset = rlds_writer.write_rlds_dataset
     max_attempts = max_attempts if max_attempts is not None else 2 * num_episodes + 2 * batch_size
     task = get_task(task_name)
     env = env_lib.make_env(task, num_points=num_points, wrist_camera=wrist_camera)
@@ -145,7 +175,7 @@ def generate_demos(task_name: str, num_episodes: int, out_dir, *, batch_size: in
         if counts["kept"] == 0:
             raise RuntimeError(f"task {task_name!r}: the expert failed all {counts['attempted']} episodes")
 
-    path = rlds_writer.write_rlds_dataset(
+    path = write_dataset(
         episodes(),
         out_dir,
         rlds_writer.dataset_name(task_name),
@@ -190,7 +220,9 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--task", required=True, choices=TASK_NAMES)
     parser.add_argument("--episodes", type=int, required=True, help="successful demonstrations to write")
-    parser.add_argument("--out", type=Path, required=True, help="dataset root (the dataset goes to OUT/mla_rig_<task>/1.0.0)")
+    parser.add_argument("--out", type=Path, required=True,
+                        help="dataset root (the dataset goes to OUT/mla_rig_<task>/1.0.0, "
+                             "or OUT/mla_rig_<task>/lerobot with --format lerobot)")
     parser.add_argument("--batch", type=int, default=16, help="environments per jitted rollout")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--max-attempts", type=int, default=None, help="stop after this many episodes (default 2N + 2B)")
@@ -201,6 +233,9 @@ def main(argv=None) -> int:
     parser.add_argument("--wrist-camera", action="store_true",
                         help="also record the camera on arm 0's hand (observation/wrist_image), for policies "
                              "that read it (config.model.modalities with 'wrist_image')")
+    parser.add_argument("--format", choices=FORMATS, default="rlds",
+                        help="rlds: OUT/mla_rig_<task>/1.0.0 (TFDS); lerobot: OUT/mla_rig_<task>/lerobot "
+                             "(LeRobot v3.0, mp4 cameras; see mla_jax.data.lerobot)")
     parser.add_argument("--overwrite", action="store_true")
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
@@ -211,6 +246,7 @@ def main(argv=None) -> int:
         args.task, args.episodes, args.out, batch_size=args.batch, seed=args.seed, max_attempts=args.max_attempts,
         overwrite=args.overwrite, progress=not args.no_progress, num_points=args.num_points,
         action_noise=tuple(args.action_noise), wrist_camera=True if args.wrist_camera else None,
+        data_format=args.format,
     )
     print(
         f"wrote {summary['num_episodes']} episodes to {summary['path']} "
