@@ -30,15 +30,73 @@ past an episode's end.
 """
 from __future__ import annotations
 
-from typing import Optional
+import dataclasses
+from typing import Any, Callable, Optional
 
 import flax.struct
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 ACTION_DIM_PER_ARM = 7
 STATE_DIM_PER_ARM = 7
 TACTILE_DIM_PER_ARM = 12
+
+
+# ----------------------------------------------------------------------------------- modalities
+
+def _state_dim(dims) -> int:
+    return getattr(dims, "state_dim", None) or STATE_DIM_PER_ARM * dims.num_arms
+
+
+@dataclasses.dataclass(frozen=True)
+class ModalitySpec:
+    """One observation input the policy can tokenize, declared once.
+
+    ``name`` is the ``Observation`` field its tokenizer reads and the name ``config.modalities``
+    and ``config.inputs`` use; ``flag`` its presence field. ``sample_shape(dims)`` is one sample's
+    shape from the model's dimensions (anything with ``image_size``, ``num_points``, ``num_arms``
+    and optionally ``state_dim``: an ``MLAConfig`` or the pipeline's ``SampleOptions``);
+    ``num_tokens(config)`` its token count in an ``MLAConfig``; ``after_text`` places its tokens
+    after the instruction (the state token) instead of before it; ``random(rng, shape)`` draws
+    plausible values (benchmarks, tests). The token layout, the observation checks, the dummy,
+    random and empty observations, the presence flags and the pipeline's sample shapes all derive
+    from :data:`MODALITY_SPECS`: a new modality is a spec here, an ``Observation`` field pair and
+    its tokenizer (``mla_jax.model.policy``).
+    """
+
+    name: str
+    sample_shape: Callable[[Any], tuple]
+    num_tokens: Callable[[Any], int]
+    random: Callable[[np.random.Generator, tuple], np.ndarray]
+    after_text: bool = False
+
+    @property
+    def flag(self) -> str:
+        return f"{self.name}_present"
+
+
+def _image_shape(dims) -> tuple:
+    return (dims.image_size, dims.image_size, 3)
+
+
+def _patches(config) -> int:
+    return (config.image_size // config.patch_size) ** 2
+
+
+# In sequence order (the ones before the instruction first).
+MODALITY_SPECS = (
+    ModalitySpec("point_cloud", lambda d: (d.num_points, 3), lambda c: c.point_stages[-1][0],
+                 lambda rng, shape: rng.uniform(-0.5, 0.5, shape)),
+    ModalitySpec("image", _image_shape, _patches, lambda rng, shape: rng.uniform(0.0, 1.0, shape)),
+    # The camera on arm 0's hand: the main camera's size and patches, its own tokenizer.
+    ModalitySpec("wrist_image", _image_shape, _patches, lambda rng, shape: rng.uniform(0.0, 1.0, shape)),
+    ModalitySpec("tactile", lambda d: (d.num_arms, TACTILE_DIM_PER_ARM), lambda c: c.num_arms,
+                 lambda rng, shape: rng.normal(size=shape)),
+    ModalitySpec("state", lambda d: (_state_dim(d),), lambda c: 1, lambda rng, shape: rng.uniform(-1.0, 1.0, shape),
+                 after_text=True),
+)
+MODALITY = {spec.name: spec for spec in MODALITY_SPECS}
 
 
 @flax.struct.dataclass
@@ -75,14 +133,8 @@ class Observation:
         return self.replace(**changes) if changes else self
 
 
-# observation field -> its presence flag (a modality's name is the field its tokenizer reads)
-MODALITY_FLAGS = {
-    "image": "image_present",
-    "wrist_image": "wrist_image_present",
-    "point_cloud": "point_cloud_present",
-    "tactile": "tactile_present",
-    "state": "state_present",
-}
+# observation field -> its presence flag
+MODALITY_FLAGS = {spec.name: spec.flag for spec in MODALITY_SPECS}
 
 
 @flax.struct.dataclass
@@ -114,22 +166,35 @@ def empty_observation(
     text_len: int = 32,
 ) -> Observation:
     """An all-absent observation of the given shapes (zeros, every ``*_present`` False)."""
+    dims = _Dims(image_size, num_points, num_arms, state_dim)
+    return observation_of(dims, batch_size, text_len, present=False)
+
+
+@dataclasses.dataclass(frozen=True)
+class _Dims:
+    image_size: int
+    num_points: int
+    num_arms: int
+    state_dim: int
+
+
+def observation_of(dims, batch_size: int, text_len: int, *, present: bool,
+                   rng: Optional[np.random.Generator] = None) -> Observation:
+    """An observation of ``dims``' shapes (see :class:`ModalitySpec`): every modality zeros (or
+    ``spec.random`` values with ``rng``) and flagged ``present``; text ids 0 with the mask equal
+    to ``present``; identity intrinsics and extrinsics; fingertips at the origin."""
     b = batch_size
-    eye = jnp.broadcast_to(jnp.eye(3, dtype=jnp.float32), (b, 3, 3))
+    fields = {}
+    for spec in MODALITY_SPECS:
+        shape = (b,) + tuple(spec.sample_shape(dims))
+        value = np.zeros(shape) if rng is None else spec.random(rng, shape)
+        fields[spec.name] = jnp.asarray(value, jnp.float32)
+        fields[spec.flag] = jnp.full((b,), present, bool)
     return Observation(
-        image=jnp.zeros((b, image_size, image_size, 3), jnp.float32),
-        wrist_image=jnp.zeros((b, image_size, image_size, 3), jnp.float32),
-        point_cloud=jnp.zeros((b, num_points, 3), jnp.float32),
-        tactile=jnp.zeros((b, num_arms, TACTILE_DIM_PER_ARM), jnp.float32),
-        state=jnp.zeros((b, state_dim), jnp.float32),
+        **fields,
         text_tokens=jnp.zeros((b, text_len), jnp.int32),
-        text_mask=jnp.zeros((b, text_len), bool),
-        intrinsics=eye,
+        text_mask=jnp.full((b, text_len), present, bool),
+        intrinsics=jnp.broadcast_to(jnp.eye(3, dtype=jnp.float32), (b, 3, 3)),
         extrinsics=jnp.broadcast_to(jnp.eye(4, dtype=jnp.float32), (b, 4, 4)),
-        fingertip_pos=jnp.zeros((b, num_arms, 3), jnp.float32),
-        image_present=jnp.zeros((b,), bool),
-        wrist_image_present=jnp.zeros((b,), bool),
-        point_cloud_present=jnp.zeros((b,), bool),
-        tactile_present=jnp.zeros((b,), bool),
-        state_present=jnp.zeros((b,), bool),
+        fingertip_pos=jnp.zeros((b, dims.num_arms, 3), jnp.float32),
     )

@@ -321,3 +321,26 @@ def test_wrist_camera_is_a_second_image_input_behind_the_modalities_switch(setup
     placeholder = plain.replace(wrist_image=jnp.zeros((B, 1, 1, 3)), wrist_image_present=absent)
     np.testing.assert_array_equal(np.asarray(setup["forward"](setup["params"], plain, x, t).prediction),
                                   np.asarray(setup["forward"](setup["params"], placeholder, x, t).prediction))
+
+
+def test_the_modality_specs_drive_the_layout_the_checks_and_the_dummies():
+    from mla_jax.model.config import MODALITIES
+    from mla_jax.model.policy import dummy_observation
+    from mla_jax.types import MODALITY_SPECS, empty_observation
+
+    cfg = mla_config("tiny", modalities=MODALITIES, num_arms=2)
+    layout, obs = token_layout(cfg), dummy_observation(cfg, 3)
+    befores = [s.name for s in MODALITY_SPECS if not s.after_text]
+    assert list(layout) == ["bos"] + befores + ["text", "state", "timestep", "actions"]
+    # the hand-worked token counts of the tiny preset: 8 point tokens, 2 x (28/14)^2 patches, 2 arms, 1 state
+    assert {s.name: layout[s.name][1] - layout[s.name][0] for s in MODALITY_SPECS} == {
+        "point_cloud": 8, "image": 4, "wrist_image": 4, "tactile": 2, "state": 1}
+    for spec in MODALITY_SPECS:
+        assert getattr(obs, spec.name).shape == (3,) + spec.sample_shape(cfg)
+        assert np.asarray(getattr(obs, spec.flag)).all()
+    assert obs.state.shape == (3, 14) and obs.tactile.shape == (3, 2, 12)
+    validate_observation(obs, cfg)
+    empty = empty_observation(2, image_size=16, num_points=32, num_arms=1, state_dim=21, text_len=5)
+    assert empty.state.shape == (2, 21) and empty.wrist_image.shape == (2, 16, 16, 3)
+    assert not any(np.asarray(getattr(empty, s.flag)).any() for s in MODALITY_SPECS)
+    assert not np.asarray(empty.text_mask).any()

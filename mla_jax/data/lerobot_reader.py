@@ -20,7 +20,7 @@ import dataclasses
 import hashlib
 import io
 import pathlib
-from typing import Any, List, Mapping, Optional, Sequence, Tuple
+from typing import List, Optional, Sequence, Tuple
 
 import numpy as np
 import pyarrow as pa
@@ -28,6 +28,7 @@ import pyarrow.parquet as pq
 
 from mla_jax.data import lerobot_format as fmt
 from mla_jax.data.errors import DataError
+from mla_jax.data.reader import _get, _put  # 'a/b' keys in nested step dicts, as the TFDS path builds them
 from mla_jax.data.lerobot_meta import EpisodeRef, LeRobotMeta, episode_id
 from mla_jax.data.lerobot_video import VideoDecodeError, decode_frames
 
@@ -317,17 +318,3 @@ def _row_groups(pf: pq.ParquetFile, episode: int) -> List[int]:
         if stats is None or not stats.has_min_max or stats.min <= episode <= stats.max:
             groups.append(g)
     return groups
-
-
-def _get(tree: Mapping[str, Any], key: str):
-    node: Any = tree
-    for part in key.split("/"):
-        node = node[part]
-    return node
-
-
-def _put(tree: dict, key: str, value) -> None:
-    parts = key.split("/")
-    for part in parts[:-1]:
-        tree = tree.setdefault(part, {})
-    tree[parts[-1]] = value

@@ -20,7 +20,8 @@ import pyarrow.parquet as pq
 
 from mla_jax.data import lerobot_format as fmt
 from mla_jax.data.lerobot_video import VideoFileWriter, VideoOptions, video_info
-from mla_jax.sim.rlds_writer import _move_into_place, episode_to_example, observation_layout, remove_stale_temporaries
+from mla_jax.sim.rlds_writer import (_move_into_place, episode_to_example, observation_layout, remove_stale_temporaries,
+                                     with_final_metadata)
 from mla_jax.types import ACTION_DIM_PER_ARM
 
 LEROBOT_DIRNAME = "lerobot"  # the dataset root is <out_dir>/<name>/lerobot (the RLDS one: <out_dir>/<name>/1.0.0)
@@ -104,12 +105,7 @@ def write_lerobot_dataset(
             writer.close()
         if writer.num_episodes == 0:
             raise ValueError(f"no episodes were given for dataset {name!r}")
-        if final_metadata is not None:
-            metadata = {**metadata, **dict(final_metadata())}
-            try:
-                json.dumps(metadata)
-            except TypeError as err:
-                raise ValueError(f"final_metadata() must be JSON-serialisable: {err}") from None
+        metadata = with_final_metadata(metadata, final_metadata)
         writer.finish(robot_type, {
             **metadata, "description": description or f"MLA rig demonstrations ({name}).",
             "image_hw": [int(image_hw[0]), int(image_hw[1])], "num_arms": int(num_arms), "num_points": int(num_points),

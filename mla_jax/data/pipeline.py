@@ -26,8 +26,7 @@ from mla_jax.data.normalization import (MIN_RANGE, STATE_MARGIN, Bounds, Dataset
 from mla_jax.data.registry import get_spec
 from mla_jax.data.samples import STAGES, SampleOptions, anchors_and_actions, episode_samples, sample_keys
 from mla_jax.data.text import tokenize_instructions
-from mla_jax.types import (ACTION_DIM_PER_ARM, STATE_DIM_PER_ARM, TACTILE_DIM_PER_ARM, Batch, FutureTargets,
-                           Observation)
+from mla_jax.types import ACTION_DIM_PER_ARM, MODALITY, TACTILE_DIM_PER_ARM, Batch, FutureTargets, Observation
 
 log = logging.getLogger(__name__)
 
@@ -335,13 +334,16 @@ def _resize_images(images_u8, size):
 
 
 def _sample_shape(key: str, o: SampleOptions):
+    """A sample key's shape after resizing, with a leading None (the episode's samples)."""
+    if key == "wrist_image" and not o.wrist_image:
+        return (None, 1, 1, 3)  # the absent placeholder of a model without the wrist camera
+    if key in MODALITY:  # the modality inputs: their declared shapes (mla_jax.types.MODALITY_SPECS)
+        return (None,) + tuple(MODALITY[key].sample_shape(o))
     s, n, a, h = o.image_size, o.num_points, o.num_arms, o.action_horizon
     shapes = {
-        "image": (s, s, 3), "wrist_image": (s, s, 3) if o.wrist_image else (1, 1, 3), "future_image": (s, s, 3),
-        "future_foreground": (s, s),
-        "state": (o.state_dim or a * STATE_DIM_PER_ARM,), "intrinsics": (3, 3), "extrinsics": (4, 4), "fingertip_pos": (a, 3),
-        "point_cloud": (n, 3), "future_point_cloud": (n, 3), "tactile": (a, TACTILE_DIM_PER_ARM),
-        "future_tactile": (a, TACTILE_DIM_PER_ARM), "actions": (h, a * ACTION_DIM_PER_ARM), "action_mask": (h,),
+        "future_image": (s, s, 3), "future_foreground": (s, s), "intrinsics": (3, 3), "extrinsics": (4, 4),
+        "fingertip_pos": (a, 3), "future_point_cloud": (n, 3), "future_tactile": (a, TACTILE_DIM_PER_ARM),
+        "actions": (h, a * ACTION_DIM_PER_ARM), "action_mask": (h,),
     }
     return (None,) + shapes.get(key, ())
 

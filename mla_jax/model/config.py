@@ -21,10 +21,10 @@ from typing import Any, Mapping, Optional
 from mla_jax.errors import UnknownNameError
 from mla_jax.model.diffusion import PREDICTION_TYPES, TIMESTEP_SPACINGS
 from mla_jax.model.presets import LlamaConfig, preset
-from mla_jax.types import ACTION_DIM_PER_ARM, STATE_DIM_PER_ARM
+from mla_jax.types import ACTION_DIM_PER_ARM, MODALITY, MODALITY_SPECS, STATE_DIM_PER_ARM
 
-# Every observation token group the policy knows, in sequence order.
-MODALITIES = ("point_cloud", "image", "wrist_image", "tactile", "state")
+# Every observation token group the policy knows (mla_jax.types.MODALITY_SPECS), in sequence order.
+MODALITIES = tuple(spec.name for spec in MODALITY_SPECS)
 # The paper's inputs (the default): the wrist camera is an option (``'wrist_image'``).
 DEFAULT_MODALITIES = ("point_cloud", "image", "tactile", "state")
 
@@ -123,32 +123,34 @@ class MLAConfig:
     def d_model(self) -> int:
         return self.llama.d_model
 
+    def num_tokens(self, modality: str) -> int:
+        """The tokens of ``modality`` in the sequence (0 when not in ``modalities``)."""
+        return MODALITY[modality].num_tokens(self) if modality in self.modalities else 0
+
     @property
     def num_image_tokens(self) -> int:
-        return (self.image_size // self.patch_size) ** 2 if "image" in self.modalities else 0
+        return self.num_tokens("image")
 
     @property
     def num_wrist_image_tokens(self) -> int:
-        """The wrist camera's patches: the same image size and patch size as the main camera's."""
-        return (self.image_size // self.patch_size) ** 2 if "wrist_image" in self.modalities else 0
+        return self.num_tokens("wrist_image")
 
     @property
     def num_point_tokens(self) -> int:
-        return self.point_stages[-1][0] if "point_cloud" in self.modalities else 0
+        return self.num_tokens("point_cloud")
 
     @property
     def num_tactile_tokens(self) -> int:
-        return self.num_arms if "tactile" in self.modalities else 0
+        return self.num_tokens("tactile")
 
     @property
     def num_state_tokens(self) -> int:
-        return 1 if "state" in self.modalities else 0
+        return self.num_tokens("state")
 
     @property
     def prefix_len(self) -> int:
         """Tokens before the timestep token: BOS, observations, text, state."""
-        return (1 + self.num_point_tokens + self.num_image_tokens + self.num_wrist_image_tokens
-                + self.num_tactile_tokens + self.max_text_len + self.num_state_tokens)
+        return 1 + self.max_text_len + sum(self.num_tokens(m) for m in MODALITIES)
 
     @property
     def seq_len(self) -> int:

@@ -47,9 +47,11 @@ from mla_jax.model import diffusion
 from mla_jax.model.config import MLAConfig
 from mla_jax.model.llama import KVCache, Llama, RMSNorm, init_cache
 from mla_jax.tokenizers import ImageTokenizer, PointCloudTokenizer, StateTokenizer, TactileTokenizer
-from mla_jax.types import MODALITY_FLAGS, TACTILE_DIM_PER_ARM, Observation
+from mla_jax.types import MODALITY_FLAGS, MODALITY_SPECS, Observation, observation_of
 
-_LAYOUT_ORDER = ("bos", "point_cloud", "image", "wrist_image", "tactile", "text", "state", "timestep", "actions")
+_BEFORE_TEXT = tuple(spec.name for spec in MODALITY_SPECS if not spec.after_text)
+_AFTER_TEXT = tuple(spec.name for spec in MODALITY_SPECS if spec.after_text)
+_LAYOUT_ORDER = ("bos",) + _BEFORE_TEXT + ("text",) + _AFTER_TEXT + ("timestep", "actions")
 _XAVIER = nn.initializers.xavier_uniform()
 _EMBED_INIT = nn.initializers.normal(stddev=0.02)
 
@@ -72,17 +74,8 @@ class PolicyOutput:
 
 def token_layout(config: MLAConfig) -> dict[str, tuple[int, int]]:
     """Static token index ranges ``name -> (start, stop)`` of the full sequence (empty when unused)."""
-    sizes = {
-        "bos": 1,
-        "point_cloud": config.num_point_tokens,
-        "image": config.num_image_tokens,
-        "wrist_image": config.num_wrist_image_tokens,
-        "tactile": config.num_tactile_tokens,
-        "text": config.max_text_len,
-        "state": config.num_state_tokens,
-        "timestep": 1,
-        "actions": config.action_horizon,
-    }
+    sizes = {"bos": 1, "text": config.max_text_len, "timestep": 1, "actions": config.action_horizon}
+    sizes.update({spec.name: config.num_tokens(spec.name) for spec in MODALITY_SPECS})
     layout, start = {}, 0
     for name in _LAYOUT_ORDER:
         layout[name] = (start, start + sizes[name])
@@ -98,24 +91,18 @@ def _is_concrete(x) -> bool:
 
 def _expected_shapes(config: MLAConfig, b: int) -> dict[str, tuple[tuple[int, ...], str]]:
     """field -> (shape, dtype kind: 'f' float, 'i' integer, 'b' bool)."""
-    s, a = config.image_size, config.num_arms
-    return {
-        "image": ((b, s, s, 3), "f"),
-        "wrist_image": ((b, s, s, 3), "f"),
-        "point_cloud": ((b, config.num_points, 3), "f"),
-        "tactile": ((b, a, TACTILE_DIM_PER_ARM), "f"),
-        "state": ((b, config.state_dim), "f"),
+    shapes = {}
+    for spec in MODALITY_SPECS:
+        shapes[spec.name] = ((b,) + tuple(spec.sample_shape(config)), "f")
+        shapes[spec.flag] = ((b,), "b")
+    shapes.update({
         "text_tokens": ((b, config.max_text_len), "i"),
         "text_mask": ((b, config.max_text_len), "b"),
         "intrinsics": ((b, 3, 3), "f"),
         "extrinsics": ((b, 4, 4), "f"),
-        "fingertip_pos": ((b, a, 3), "f"),
-        "image_present": ((b,), "b"),
-        "wrist_image_present": ((b,), "b"),
-        "point_cloud_present": ((b,), "b"),
-        "tactile_present": ((b,), "b"),
-        "state_present": ((b,), "b"),
-    }
+        "fingertip_pos": ((b, config.num_arms, 3), "f"),
+    })
+    return shapes
 
 
 _KIND_NAMES = {"f": "floating", "i": "integer", "b": "bool"}
@@ -267,6 +254,24 @@ def _masked(x: jax.Array, present: jax.Array) -> jax.Array:
     return jnp.where(present.reshape(present.shape + (1,) * (x.ndim - 1)), x, jnp.zeros((), x.dtype))
 
 
+def _image_tokenizer(cfg: MLAConfig, dt, pdt) -> nn.Module:
+    return ImageTokenizer(cfg.d_model, cfg.patch_size, dtype=dt, param_dtype=pdt)
+
+
+# modality (mla_jax.types.MODALITY_SPECS) -> (its submodule's name, a factory (config, dtype, param_dtype) -> tokenizer).
+# A tokenizer maps the modality's field f32[B, *sample_shape] to tokens f32[B, T, d] (the point
+# cloud's also returns its token centers f32[B, T, 3]).
+_TOKENIZERS = {
+    "point_cloud": ("point_tokenizer", lambda cfg, dt, pdt: PointCloudTokenizer(
+        cfg.d_model, cfg.num_point_tokens, stages=cfg.point_stages, widths=cfg.point_widths, dtype=dt,
+        param_dtype=pdt)),
+    "image": ("image_tokenizer", _image_tokenizer),
+    "wrist_image": ("wrist_image_tokenizer", _image_tokenizer),  # another camera: its own projection
+    "tactile": ("tactile_tokenizer", lambda cfg, dt, pdt: TactileTokenizer(cfg.d_model, dtype=dt, param_dtype=pdt)),
+    "state": ("state_tokenizer", lambda cfg, dt, pdt: StateTokenizer(cfg.d_model, dtype=dt, param_dtype=pdt)),
+}
+
+
 class MLAPolicy(nn.Module):
     """The policy network; see the module docstring for the sequence and its rules."""
 
@@ -275,17 +280,9 @@ class MLAPolicy(nn.Module):
     def setup(self):
         cfg = self.config
         d, dt, pdt = cfg.d_model, jnp.dtype(cfg.llama.dtype), jnp.dtype(cfg.llama.param_dtype)
-        if "point_cloud" in cfg.modalities:
-            self.point_tokenizer = PointCloudTokenizer(d, cfg.num_point_tokens, stages=cfg.point_stages,
-                                                       widths=cfg.point_widths, dtype=dt, param_dtype=pdt)
-        if "image" in cfg.modalities:
-            self.image_tokenizer = ImageTokenizer(d, cfg.patch_size, dtype=dt, param_dtype=pdt)
-        if "wrist_image" in cfg.modalities:
-            self.wrist_image_tokenizer = ImageTokenizer(d, cfg.patch_size, dtype=dt, param_dtype=pdt)
-        if "tactile" in cfg.modalities:
-            self.tactile_tokenizer = TactileTokenizer(d, dtype=dt, param_dtype=pdt)
-        if "state" in cfg.modalities:
-            self.state_tokenizer = StateTokenizer(d, dtype=dt, param_dtype=pdt)
+        for modality in cfg.modalities:
+            name, make = _TOKENIZERS[modality]
+            setattr(self, name, make(cfg, dt, pdt))
         self.backbone = Llama(cfg.llama)
         self.action_embedder = ActionEmbedder(d, dt)
         self.timestep_embedder = TimestepEmbedder(d, dtype=dt)
@@ -304,33 +301,29 @@ class MLAPolicy(nn.Module):
             pieces.append(tokens.astype(dt))
             masks.append(mask)
 
-        add(self.backbone.embed(jnp.full((b, 1), cfg.bos_id, jnp.int32)), jnp.ones((b, 1), bool))
         centers = jnp.zeros((b, 0, 3), jnp.float32)
-        if "point_cloud" in cfg.modalities:
-            present = obs.point_cloud_present
-            tokens, centers = self.point_tokenizer(_masked(obs.point_cloud.astype(jnp.float32), present))
+
+        def add_modality(modality):
+            nonlocal centers
+            if modality not in cfg.modalities:
+                return
+            present = getattr(obs, MODALITY_FLAGS[modality])
+            tokenizer = getattr(self, _TOKENIZERS[modality][0])
+            tokens = tokenizer(_masked(getattr(obs, modality).astype(jnp.float32), present))
+            if modality == "point_cloud":
+                tokens, centers = tokens
+                centers = _masked(centers.astype(jnp.float32), present)
             add(_masked(tokens, present), jnp.broadcast_to(present[:, None], tokens.shape[:2]))
-            centers = _masked(centers.astype(jnp.float32), present)
-        if "image" in cfg.modalities:
-            present = obs.image_present
-            tokens = self.image_tokenizer(_masked(obs.image.astype(jnp.float32), present))
-            add(_masked(tokens, present), jnp.broadcast_to(present[:, None], tokens.shape[:2]))
-        if "wrist_image" in cfg.modalities:
-            present = obs.wrist_image_present
-            tokens = self.wrist_image_tokenizer(_masked(obs.wrist_image.astype(jnp.float32), present))
-            add(_masked(tokens, present), jnp.broadcast_to(present[:, None], tokens.shape[:2]))
-        if "tactile" in cfg.modalities:
-            present = obs.tactile_present
-            tokens = self.tactile_tokenizer(_masked(obs.tactile.astype(jnp.float32), present))
-            add(_masked(tokens, present), jnp.broadcast_to(present[:, None], tokens.shape[:2]))
+
+        add(self.backbone.embed(jnp.full((b, 1), cfg.bos_id, jnp.int32)), jnp.ones((b, 1), bool))
+        for modality in _BEFORE_TEXT:
+            add_modality(modality)
         text_mask = obs.text_mask
         # Padded ids are replaced by BOS so that any value there (even out of the vocabulary) is inert.
         text = jnp.where(text_mask, obs.text_tokens.astype(jnp.int32), cfg.bos_id)
         add(jnp.where(text_mask[..., None], self.backbone.embed(text), 0), text_mask)
-        if "state" in cfg.modalities:
-            present = obs.state_present
-            tokens = self.state_tokenizer(_masked(obs.state.astype(jnp.float32), present))
-            add(_masked(tokens, present), present[:, None])
+        for modality in _AFTER_TEXT:
+            add_modality(modality)
         embeddings = jnp.concatenate(pieces, axis=1)
         mask = jnp.concatenate(masks, axis=1)
         if embeddings.shape[1] != cfg.prefix_len:
@@ -519,36 +512,16 @@ def sample_actions_uncached(model: MLAPolicy, params, observation: Observation, 
 
 def dummy_observation(config: MLAConfig, batch_size: int = 1) -> Observation:
     """An all-present observation of the config's shapes (zeros; text mask all True)."""
-    b, a = batch_size, config.num_arms
-    ones = jnp.ones((b,), bool)
-    return Observation(
-        image=jnp.zeros((b, config.image_size, config.image_size, 3), jnp.float32),
-        wrist_image=jnp.zeros((b, config.image_size, config.image_size, 3), jnp.float32),
-        point_cloud=jnp.zeros((b, config.num_points, 3), jnp.float32),
-        tactile=jnp.zeros((b, a, TACTILE_DIM_PER_ARM), jnp.float32),
-        state=jnp.zeros((b, config.state_dim), jnp.float32),
-        text_tokens=jnp.zeros((b, config.max_text_len), jnp.int32),
-        text_mask=jnp.ones((b, config.max_text_len), bool),
-        intrinsics=jnp.broadcast_to(jnp.eye(3, dtype=jnp.float32), (b, 3, 3)),
-        extrinsics=jnp.broadcast_to(jnp.eye(4, dtype=jnp.float32), (b, 4, 4)),
-        fingertip_pos=jnp.zeros((b, a, 3), jnp.float32),
-        image_present=ones, wrist_image_present=ones, point_cloud_present=ones, tactile_present=ones, state_present=ones,
-    )
+    return observation_of(config, batch_size, config.max_text_len, present=True)
 
 
 def random_observation(config: MLAConfig, batch_size: int = 1, seed: int = 0) -> Observation:
     """An all-present observation of the config's shapes with random values (for benchmarks and tests):
     image in [0, 1], points in [-0.5, 0.5]^3, normal tactile, state in [-1, 1], non-special text ids."""
     rng = np.random.default_rng(seed)
-    obs = dummy_observation(config, batch_size)
+    obs = observation_of(config, batch_size, config.max_text_len, present=True, rng=rng)
     return obs.replace(
-        image=jnp.asarray(rng.uniform(size=obs.image.shape), jnp.float32),
-        wrist_image=jnp.asarray(rng.uniform(size=obs.wrist_image.shape), jnp.float32),
-        point_cloud=jnp.asarray(rng.uniform(-0.5, 0.5, size=obs.point_cloud.shape), jnp.float32),
-        tactile=jnp.asarray(rng.normal(size=obs.tactile.shape), jnp.float32),
-        state=jnp.asarray(rng.uniform(-1, 1, size=obs.state.shape), jnp.float32),
-        text_tokens=jnp.asarray(rng.integers(3, config.llama.vocab_size, obs.text_tokens.shape), jnp.int32),
-    )
+        text_tokens=jnp.asarray(rng.integers(3, config.llama.vocab_size, obs.text_tokens.shape), jnp.int32))
 
 
 def init_policy(config: MLAConfig, rng: jax.Array, batch_size: int = 1, *, boxed: bool = False) -> dict:

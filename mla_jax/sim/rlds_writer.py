@@ -216,12 +216,7 @@ def write_rlds_dataset(
         with _tfds_bars_off():  # the caller shows its own progress (make_demos: one bar of episodes)
             builder.download_and_prepare(download_config=tfds.download.DownloadConfig(try_download_gcs=False))
         # The metadata was captured before the generator ran; refresh it with the final counts.
-        if final_metadata is not None:
-            metadata = {**metadata, **dict(final_metadata())}
-            try:
-                json.dumps(metadata)
-            except TypeError as err:
-                raise ValueError(f"final_metadata() must be JSON-serialisable: {err}") from None
+        metadata = with_final_metadata(metadata, final_metadata)
         tfds.core.MetadataDict(_layout_metadata(stats, metadata, image_hw, num_arms, num_points, num_objects)).save_metadata(
             str(tmp_root / name / DATASET_VERSION)
         )
@@ -253,6 +248,18 @@ def remove_stale_temporaries(out_dir: Path, name: str) -> list[Path]:
             shutil.rmtree(tmp, ignore_errors=True)
             removed.append(tmp)
     return removed
+
+
+def with_final_metadata(metadata: dict, final_metadata) -> dict:
+    """``metadata`` updated with ``final_metadata()`` (when given), checked to be JSON-serialisable."""
+    if final_metadata is None:
+        return metadata
+    metadata = {**metadata, **dict(final_metadata())}
+    try:
+        json.dumps(metadata)
+    except TypeError as err:
+        raise ValueError(f"final_metadata() must be JSON-serialisable: {err}") from None
+    return metadata
 
 
 def _layout_metadata(stats, metadata, image_hw, num_arms, num_points, num_objects):
