@@ -117,6 +117,7 @@ def test_resume_matches_uninterrupted_run(tmp_path):
     lines = (tmp_path / "full" / "metrics.jsonl").read_text().splitlines()
     assert [json.loads(x)["step"] for x in lines] == [1, 2, 3, 4]
     assert (tmp_path / "full" / "tensorboard").is_dir()
+    assert (tmp_path / "full" / "curves.png").stat().st_size > 0  # drawn when the run ended
     # the checkpoint is self-describing
     config, params, stats, tok = checkpoints.load_checkpoint(tmp_path / "full")
     assert config == model_config(tiny_config("pretrain", tmp_path))

@@ -98,6 +98,17 @@ def _init_from(path: str, params, shardings):
     return jax.device_put(merged, shardings), report
 
 
+def _draw_curves(workdir) -> None:
+    """``curves.png`` beside ``metrics.jsonl``; a drawing failure is logged, never raised (the run's
+    checkpoints and metrics are what matter)."""
+    from mla_jax.training.curves import write_training_curves
+
+    try:
+        log.info("training curves: %s", write_training_curves(workdir))
+    except (ValueError, OSError) as err:
+        log.warning("no training curves drawn: %s", err)
+
+
 def train(config: ml_collections.ConfigDict, *, policy: Optional[nn.Module] = None,
           stop_after: Optional[int] = None) -> dict:
     """Runs ``config.steps`` steps (resuming from the workdir when ``config.resume``).
@@ -189,5 +200,7 @@ def train(config: ml_collections.ConfigDict, *, policy: Optional[nn.Module] = No
             bar.close()
         checkpointer.close()
         writer.close()
+    if writer.enabled and writer.path.exists():
+        _draw_curves(checkpointer.workdir)
     return {"step": step, "metrics": metrics, "history": history, "init_report": init_report,
             "workdir": str(checkpointer.workdir), "state": state}
