@@ -106,15 +106,14 @@ def load_bundle(checkpoint: pathlib.Path, task_name: str, ema: bool = True) -> r
 
 
 def controller_for(args, task, env, batch: int,
-                   bundle: rollout.PolicyBundle | None = None) -> tuple[rollout.Controller, str]:
+                   bundle: rollout.PolicyBundle | None) -> tuple[rollout.Controller, str]:
     """The task's controller and its execution mode ('chunks' or 'keyframes'); ``bundle``: the
-    policy, when already loaded (else read from ``args.checkpoint``)."""
+    policy (None with ``--expert``)."""
     if args.expert:
         return rollout.expert_controller(env), "chunks"
     from mla_jax.errors import ConfigError
     from mla_jax.training.checkpoints import CheckpointMismatchError
 
-    bundle = bundle or load_bundle(args.checkpoint, task.name, ema=not args.no_ema)
     if "wrist_image" in bundle.config.modalities and len(env.scene.cameras) < 2:
         raise ConfigError(f"the policy reads the wrist camera, and the environment of {task.name!r} renders none: "
                           "build it with make_env(task, wrist_camera=True)")

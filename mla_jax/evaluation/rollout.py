@@ -108,6 +108,14 @@ def _resize_intrinsics(k: jax.Array, from_hw: tuple[int, int], to_hw: tuple[int,
     return jnp.diag(jnp.array([sx, sy, 1.0], jnp.float32)) @ k
 
 
+def _model_image(image_u8: jax.Array, size: int) -> jax.Array:
+    """u8[B, h, w, 3] -> f32[B, size, size, 3] in [0, 1] (bilinear when the sizes differ)."""
+    image = image_u8.astype(jnp.float32) / 255.0
+    if image.shape[1:3] != (size, size):
+        image = jax.image.resize(image, (image.shape[0], size, size, 3), "bilinear")
+    return image
+
+
 def rig_to_model_observation(
     rig: RigObservation,
     text_tokens: jax.Array,
@@ -132,15 +140,12 @@ def rig_to_model_observation(
     """
     b, h, w, _ = rig.image.shape
     size = config.image_size
-    image = rig.image.astype(jnp.float32) / 255.0
+    image = _model_image(rig.image, size)
     intrinsics = rig.intrinsics
     if (h, w) != (size, size):
-        image = jax.image.resize(image, (b, size, size, 3), "bilinear")
         intrinsics = jax.vmap(lambda k: _resize_intrinsics(k, (h, w), (size, size)))(intrinsics)
     if "wrist_image" in config.modalities:
-        wrist = rig.wrist_image.astype(jnp.float32) / 255.0
-        if wrist.shape[1:3] != (size, size):
-            wrist = jax.image.resize(wrist, (b, size, size, 3), "bilinear")
+        wrist = _model_image(rig.wrist_image, size)
     else:  # no slots to fill: the absent placeholder
         wrist = jnp.zeros((b, 1, 1, 3), jnp.float32)
     cloud = rig.point_cloud
