@@ -75,7 +75,10 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="keyframes: run the policy only at steps where an environment needs a target (cond) "
                         "or every step, selecting per environment (select)")
     p.add_argument("--max-steps", type=int, default=None, help="control steps per episode (default: the task's)")
-    p.add_argument("--videos", type=int, default=2, help="episodes per task saved as GIF with tactile traces")
+    p.add_argument("--videos", type=int, default=2,
+                   help="episodes per task saved as GIF with tactile and action traces")
+    p.add_argument("--video-size", type=int, default=video.VIEW_SIZE,
+                   help="the videos' frame height in pixels (rendered afterwards; the policy's camera keeps its size)")
     p.add_argument("--baseline", action="store_true", help="also time the Python-loop baseline on one batch")
     p.add_argument("--out", type=pathlib.Path, default=None, help="report folder (default: CHECKPOINT/eval)")
     p.add_argument("--predictions", type=int, default=0, metavar="N",
@@ -178,7 +181,8 @@ def evaluate_task(args, name: str, out_dir: pathlib.Path) -> tuple[report_lib.Ta
         length += np.asarray(outcome.length)[:take].tolist()
         if i == 0 and args.videos > 0:
             for e in range(min(args.videos, take)):
-                frames = video.tactile_video_frames(np.asarray(outcome.frames[e]), np.asarray(outcome.tactile[e]))
+                view = video.render_view(env, np.asarray(outcome.qpos[e]), args.video_size)
+                frames = video.episode_video_frames(view, np.asarray(outcome.tactile[e]), np.asarray(outcome.actions[e]))
                 videos.append(video.write_video(out_dir / "videos" / f"{name}_{e:02d}.gif", frames))
     result = report_lib.summarize_task(name, success, progress, length)
     # the first batch includes compilation; the steady rate is over the others when there are any

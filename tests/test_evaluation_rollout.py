@@ -5,6 +5,7 @@ default suite; the cross-checks against the rig's own expert rollout are ``slow`
 """
 import json
 
+import imageio.v3 as iio
 import jax
 import numpy as np
 import pytest
@@ -20,8 +21,8 @@ EPISODES = 2
 
 
 def test_evaluate_cli_report_recounts(tmp_path, capsys):
-    evaluate.main(["--expert", "--tasks", TASK, "--episodes", "3", "--batch", "2", "--videos", "0",
-                   "--max-steps", "12", "--out", str(tmp_path)])
+    evaluate.main(["--expert", "--tasks", TASK, "--episodes", "3", "--batch", "2", "--videos", "1",
+                   "--video-size", "48", "--max-steps", "12", "--out", str(tmp_path)])
     report = json.loads((tmp_path / "report.json").read_text())
     task = report["tasks"][TASK]
     assert task["episodes"] == 3 == len(task["per_episode_success"])
@@ -33,6 +34,12 @@ def test_evaluate_cli_report_recounts(tmp_path, capsys):
     # 12 control steps are too few to stamp: the report must not claim success
     assert task["successes"] == 0 and all(p < 1.0 for p in task["per_episode_progress"])
     assert TASK in capsys.readouterr().out
+    # one video: 12 frames rendered 48 px high from the recorded positions, the tactile and
+    # action panels beside them, linked from the HTML report
+    (gif,) = (tmp_path / "videos").glob("*.gif")
+    frames = iio.imread(gif)
+    assert frames.shape[:3] == (12, 48, 3 * 48)
+    assert gif.name in (tmp_path / "report.html").read_text()
 
 
 @pytest.fixture(scope="module")

@@ -40,8 +40,7 @@ from mujoco import mjx
 from mla_jax.evaluation.rollout import Controller, EpisodeOutcome, PolicyBundle, call_keys, mla_policy_controller
 from mla_jax.sim import control
 from mla_jax.sim import tactile as tactile_lib
-from mla_jax.sim.env import RigEnv, SimState
-from mla_jax.types import TACTILE_DIM_PER_ARM
+from mla_jax.sim.env import RigEnv
 
 
 def _add_axis(tree):
@@ -61,26 +60,12 @@ class _CSteppedEnv:
         self.act = jax.jit(lambda c, s, o, k: controller.chunk(c, _add_axis(s), o, k))
         self.ik = jax.jit(lambda d, a: control.ik_targets(mx, d, arms, a[0]))
         self.pad_forces = jax.jit(lambda d: tactile_lib.pad_frame_forces(mx, d, pads, sites))
-        self.finish = jax.jit(self._finish)
+        self.finish = jax.jit(env.finish_step)  # the rig's own step tail, after C physics
         self.success, self.progress = jax.jit(env.success), jax.jit(env.progress)
         # actuator ids as numpy index arrays for writing MjData.ctrl in place
         self.arm_ctrl = [np.asarray(a.arm_actuator_ids) for a in arms]
         self.grip_ctrl = [a.gripper_actuator_id for a in arms]
         self.mj_model = m
-
-    def _finish(self, prev: SimState, data: mjx.Data, window_forces: jax.Array) -> SimState:
-        """The rest of ``RigEnv.step`` after physics: tactile average, task events, key, counter.
-
-        data: the MJX copy of the forwarded C state; window_forces: f32[W-1, 2A, 3] pad-frame
-        forces after the last W-1 substeps (W = ``env.tactile_window``).
-        """
-        env = self.env
-        last = self.pad_forces(data)[None]
-        force = jnp.mean(jnp.concatenate([window_forces, last]), 0)
-        tac = tactile_lib.features_from_forces(force).reshape(env.num_arms, TACTILE_DIM_PER_ARM)
-        info = env.task.update_info(prev.info, data, tac)
-        key, _ = jax.random.split(prev.key)
-        return SimState(data=data, step=prev.step + 1, key=key, info=info, tactile=tac, pad_force=force)
 
     def put(self, mj_data: mujoco.MjData) -> mjx.Data:
         return mjx.put_data(self.mj_model, mj_data)
@@ -160,6 +145,4 @@ def run_mujoco_loop(env: RigEnv, controller_or_policy: Union[Controller, PolicyB
         success=np.array(success),
         progress=np.array(progress, np.float32),
         length=np.array(length, np.int32),
-        frames=None,
-        tactile=None,
     )

@@ -139,7 +139,7 @@ td:first-child, th:first-child {{ text-align: left; }}
 .eps {{ display: flex; flex-wrap: wrap; gap: 2px; max-width: 60em; }}
 .ep {{ width: 2.2em; text-align: center; font-size: 0.75em; color: white; padding: 2px 0; }}
 .ok {{ background: #2e8b57; }} .fail {{ background: #c0392b; }}
-.videos {{ display: flex; flex-wrap: wrap; gap: 1em; }} img {{ image-rendering: pixelated; min-width: 256px; }}
+.videos {{ display: flex; flex-wrap: wrap; gap: 1em; }} img {{ max-width: 100%; }}
 pre {{ background: #f6f6f6; padding: 1em; }}
 </style></head><body>
 <h1>Evaluation of {esc(meta.get("checkpoint", ""))}</h1>

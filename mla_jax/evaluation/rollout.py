@@ -97,8 +97,11 @@ class EpisodeOutcome:
     success: jax.Array  # bool[B] success at the end of the episode
     progress: jax.Array  # f32[B] progress at the end of the episode
     length: jax.Array  # i32[B] control steps until the first success (episode length if none)
-    frames: Optional[jax.Array]  # u8[B, T, H, W, 3] main camera before each step (if recorded)
-    tactile: Optional[jax.Array]  # f32[B, T, A, 12] (if recorded)
+    # Recorded for videos (``record=True``; None otherwise): enough to render any camera at any
+    # resolution afterwards (``evaluation.video.render_view``) without ray casting every step.
+    qpos: Optional[jax.Array] = None  # f32[B, T, nq] the simulation's positions before each step
+    tactile: Optional[jax.Array] = None  # f32[B, T, A, 12] the tactile features before each step
+    actions: Optional[jax.Array] = None  # f32[B, T, A*7] the action executed at each step
 
 
 def _resize_intrinsics(k: jax.Array, from_hw: tuple[int, int], to_hw: tuple[int, int]) -> jax.Array:
@@ -255,8 +258,9 @@ def evaluation_keys(seed: int, task_name: str, batch_index: int, batch: int) -> 
 
 def make_control_step(env: RigEnv, horizon: int, *, record: bool = False):
     """One batched control step for ``lax.scan``: ``(states, (action f32[B, D], t)) -> (states, outs)``
-    with outs = (success bool[B], progress f32[B]) after the step, plus (image, tactile) before it
-    when ``record``. Steps at ``t >= horizon`` leave the states unchanged (a chunk may overrun)."""
+    with outs = (success bool[B], progress f32[B]) after the step, plus (qpos, tactile) before it
+    and the action when ``record``. Steps at ``t >= horizon`` leave the states unchanged (a chunk
+    may overrun)."""
     step_all = jax.vmap(env.step)
 
     def control_step(states, inputs):
@@ -264,8 +268,7 @@ def make_control_step(env: RigEnv, horizon: int, *, record: bool = False):
         nxt = jax.lax.cond(t < horizon, lambda s: step_all(s, action), lambda s: s, states)
         out = (jax.vmap(env.success)(nxt), jax.vmap(env.progress)(nxt))
         if record:
-            rig = jax.vmap(env.observe)(states)
-            out = out + (rig.image, rig.tactile)
+            out = out + (states.data.qpos, states.tactile, action)
         return nxt, out
 
     return control_step
@@ -285,7 +288,8 @@ def make_fused_evaluation(env: RigEnv, controller: Controller, num_steps: Option
 
     An outer scan over policy calls (one render + one ``act`` each) runs an inner scan over the
     call's k control steps; steps past the episode's horizon (when k does not divide it) leave
-    the state unchanged. With ``record`` every control step is rendered for the videos.
+    the state unchanged. With ``record`` each step's positions, tactile features and action are
+    kept for the videos (rendered afterwards, for the episodes shown only).
 
     The environments are split over ``devices`` (default: the host's CPU devices, see
     :mod:`mla_jax.sim.batching`); ``policy_key`` is split into one key per environment first and
@@ -311,15 +315,12 @@ def make_fused_evaluation(env: RigEnv, controller: Controller, num_steps: Option
         (final, _, _), outs = jax.lax.scan(call, carry0, jnp.arange(calls))
         # [calls, k, B, ...] -> [B, horizon, ...]
         per_step = [jnp.swapaxes(x.reshape((calls * k,) + x.shape[2:])[:horizon], 0, 1) for x in outs]
-        frames = tactile = None
-        if record:
-            frames, tactile = per_step[2:]
+        recorded = dict(zip(("qpos", "tactile", "actions"), per_step[2:]))
         return EpisodeOutcome(
             success=jax.vmap(env.success)(final),
             progress=jax.vmap(env.progress)(final),
             length=_first_success_length(per_step[0]),
-            frames=frames,
-            tactile=tactile,
+            **recorded,
         )
 
     split = batching.shard_envs(episodes, 2, devices=devices)
@@ -368,8 +369,6 @@ def make_python_loop(env: RigEnv, controller: Controller, num_steps: Optional[in
             success=np.array(results["success"]),
             progress=np.array(results["progress"], np.float32),
             length=np.array(results["length"], np.int32),
-            frames=None,
-            tactile=None,
         )
 
     return run

@@ -1,18 +1,40 @@
-"""Episode videos with the tactile signals drawn beside the camera frames (numpy + imageio).
+"""Episode videos with the tactile signals and the executed actions drawn beside the frames.
+
+The frames are rendered after the rollout from the recorded positions (:func:`render_view`), at
+a viewing resolution of the user's choice (256 px by default) whatever the policy's camera
+resolution, and only for the episodes shown.
 
 The tactile panel plots, per arm, the normal force of the left and right pad (``F_n``,
 indices 0 and 6 of the 12-value layout in ``mla_jax.types``) and their tangential force
 (``F_t``, indices 1 and 7) as traces over the episode, with a cursor at the current frame,
-so contact events (a stamp pressing, a grip tightening) are visible next to the image.
+so contact events (a stamp pressing, a grip tightening) are visible next to the image. The
+action panel plots, per arm, the executed hand motion (dx, dy, dz over +-5 cm per step) and
+the gripper command (0 closed, 1 open).
 """
 from __future__ import annotations
 
+import dataclasses
 import pathlib
 
 import imageio.v3 as iio
+import jax
+import jax.numpy as jnp
 import numpy as np
+from mujoco import mjx
 
-from mla_jax.types import TACTILE_DIM_PER_ARM
+from mla_jax.sim import camera as camera_lib
+from mla_jax.sim.control import MAX_DELTA_POS
+from mla_jax.types import ACTION_DIM_PER_ARM, TACTILE_DIM_PER_ARM
+
+VIEW_SIZE = 256  # pixels: the rendered frame's height
+
+# (index in the 7-value per-arm action, colour, value -> [0, 1] on the panel)
+_ACTION_TRACES = (
+    (0, (230, 60, 60), lambda a: 0.5 + 0.5 * a / MAX_DELTA_POS),
+    (1, (60, 190, 120), lambda a: 0.5 + 0.5 * a / MAX_DELTA_POS),
+    (2, (60, 110, 230), lambda a: 0.5 + 0.5 * a / MAX_DELTA_POS),
+    (6, (40, 40, 40), lambda a: a),
+)
 
 # (index in the 12-value per-arm layout, RGB colour)
 _TRACES = ((0, (230, 60, 60)), (6, (60, 110, 230)), (1, (240, 170, 50)), (7, (60, 190, 120)))
@@ -35,6 +57,68 @@ def _panel(tactile: np.ndarray, t: int, height: int, width: int, scale: float) -
             panel[ys, xs[: t + 1]] = colour
         panel[top:bottom, xs[t]] = 120
     return panel
+
+
+def _action_panel(actions: np.ndarray, t: int, height: int, width: int) -> np.ndarray:
+    """Draws ``actions: f32[T, A*7]`` up to frame t (see ``_ACTION_TRACES``) into a uint8 panel."""
+    num_steps = actions.shape[0]
+    num_arms = actions.shape[1] // ACTION_DIM_PER_ARM
+    panel = np.full((height, width, 3), 255, np.uint8)
+    rows_per_arm = height // num_arms
+    xs = np.linspace(0, width - 1, max(num_steps, 2)).astype(int)
+    for arm in range(num_arms):
+        top = arm * rows_per_arm
+        bottom = top + rows_per_arm - 1
+        panel[bottom, :] = 200
+        panel[(top + bottom) // 2, :] = 235  # zero motion
+        for index, colour, to_unit in _ACTION_TRACES:
+            values = np.clip(np.nan_to_num(to_unit(actions[: t + 1, arm * ACTION_DIM_PER_ARM + index])), 0.0, 1.0)
+            ys = (bottom - values * (rows_per_arm - 2)).astype(int)
+            panel[ys, xs[: t + 1]] = colour
+        panel[top:bottom, xs[t]] = 120
+    return panel
+
+
+def render_view(env, qpos: np.ndarray, size: int = VIEW_SIZE) -> np.ndarray:
+    """Renders ``env``'s main camera at ``size`` pixels high for each of ``qpos: f32[T, nq]``
+    (the positions an evaluation recorded, ``EpisodeOutcome.qpos``) -> ``uint8[T, size, W, 3]``,
+    W keeping the camera's aspect. The camera's pose and field of view are the policy's; only
+    the resolution differs.
+    """
+    qpos = np.asarray(qpos, np.float32)
+    nq = env.mj_model.nq
+    if qpos.ndim != 2 or qpos.shape[1] != nq:
+        raise ValueError(f"qpos must be f32[T, nq={nq}] for task {env.task.name!r}, got shape {qpos.shape}")
+    if size < 1:
+        raise ValueError(f"size must be a positive number of pixels, got {size}")
+    cam = env.scene.main_camera
+    view = dataclasses.replace(cam, height=size, width=max(1, round(size * cam.width / cam.height)))
+    m, cam_id = env.mjx_model, env.scene.camera_ids[0]
+    blank = mjx.make_data(m)
+
+    @jax.jit
+    def frame(q):
+        d = mjx.camlight(m, mjx.kinematics(m, blank.replace(qpos=q)))
+        rgb = camera_lib.render(m, d, view, cam_id)[0]
+        return jnp.round(jnp.clip(rgb, 0.0, 1.0) * 255.0).astype(jnp.uint8)  # as RigEnv.observe
+
+    return np.stack([np.asarray(frame(q)) for q in qpos])
+
+
+def episode_video_frames(frames: np.ndarray, tactile: np.ndarray, actions: np.ndarray | None = None,
+                         force_scale: float | None = None) -> np.ndarray:
+    """Frames ``uint8[T, H, W, 3]``, ``tactile f32[T, A, 12]`` and optionally the executed
+    ``actions f32[T, A*7]`` -> ``uint8[T, H, W + W (+ W), 3]``: the frame, the tactile panel and
+    the action panel side by side."""
+    tiled = tactile_video_frames(frames, tactile, force_scale)
+    if actions is None:
+        return tiled
+    actions = np.asarray(actions, np.float32)
+    if actions.ndim != 2 or actions.shape[0] != tiled.shape[0] or actions.shape[1] % ACTION_DIM_PER_ARM:
+        raise ValueError(f"actions must be f32[T={tiled.shape[0]}, A*7], got shape {actions.shape}")
+    _, height, width, _ = frames.shape
+    return np.stack([np.concatenate([f, _action_panel(actions, t, height, width)], axis=1)
+                     for t, f in enumerate(tiled)])
 
 
 def tactile_video_frames(frames: np.ndarray, tactile: np.ndarray, force_scale: float | None = None) -> np.ndarray:

@@ -180,12 +180,23 @@ class RigEnv:
         # mjx.step leaves kinematics and contact forces at the pre-integration positions; one
         # forward pass makes pose, contacts, tactile and images describe the same instant.
         d = mjx.forward(m, d)
-        last = tactile_lib.pad_frame_forces(m, d, *self._pads)[None]
-        force = jnp.mean(jnp.concatenate([forces[self.substeps - self.tactile_window + 1 :], last]), 0)
+        return self.finish_step(state, d, forces[self.substeps - self.tactile_window + 1 :])
+
+    def finish_step(self, prev: SimState, data: mjx.Data, window_forces: jax.Array) -> SimState:
+        """The end of a control step once physics ran and ``data`` was forwarded to the post-step
+        instant: the tactile average, the task's events, the key and the counter. Shared by
+        :meth:`step` and any other physics engine stepping the same scene (the MuJoCo-C loop of
+        ``mla_jax.evaluation.mujoco_loop``).
+
+        window_forces: f32[W-1, 2A, 3] pad-frame forces after the last W-1 substeps
+        (W = ``tactile_window``); the forces at ``data`` complete the window.
+        """
+        last = tactile_lib.pad_frame_forces(self.mjx_model, data, *self._pads)[None]
+        force = jnp.mean(jnp.concatenate([window_forces, last]), 0)
         tac = self._tactile(force)
-        info = self.task.update_info(state.info, d, tac)
-        key, _ = jax.random.split(state.key)
-        return SimState(data=d, step=state.step + 1, key=key, info=info, tactile=tac, pad_force=force)
+        info = self.task.update_info(prev.info, data, tac)
+        key, _ = jax.random.split(prev.key)
+        return SimState(data=data, step=prev.step + 1, key=key, info=info, tactile=tac, pad_force=force)
 
     def observe(self, state: SimState, *, render: bool = True) -> RigObservation:
         """Renders the cameras and reads the sensors (noise drawn from the state's key).
@@ -268,44 +279,42 @@ def make_env(task: Task, **kwargs) -> RigEnv:
 PolicyFn = Callable[[SimState, Optional[RigObservation]], jax.Array]
 
 
+def make_batched_rollout(init_one: Callable, step_one: Callable, num_steps: int, *, devices=None):
+    """The rig's one batched-rollout loop: a compiled ``keys [B] -> (final carry, outputs)``.
+
+    Each environment's carry starts as ``init_one(key)`` (its reset state, plus whatever a
+    controller keeps: an expert's phase, a noise key) and advances by ``step_one(carry, t) ->
+    (carry, out)`` for t = 0 .. num_steps - 1: one ``scan`` over control steps of a ``vmap``
+    over environments, split over ``devices`` (default: the host's CPU devices;
+    :mod:`mla_jax.sim.batching`). The per-step outputs come back batch-major, ``[B, T, ...]``.
+    """
+
+    def run(keys):
+        carry = jax.vmap(init_one)(keys)
+        final, outs = jax.lax.scan(jax.vmap(step_one, in_axes=(0, None)), carry, jnp.arange(num_steps))
+        return final, jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 0, 1), outs)  # [T, B] -> [B, T]
+
+    return batching.shard_envs(run, 1, devices=devices)
+
+
 def make_rollout(env: RigEnv, policy_fn: PolicyFn, num_steps: int, *, observe: bool = True, devices=None):
-    """A compiled ``keys -> (final_state, Trajectory)`` over a batch of environments, split over
-    ``devices`` (default: the host's CPU devices; :mod:`mla_jax.sim.batching`).
+    """A compiled ``keys -> (final_state, Trajectory)`` over a batch of environments
+    (:func:`make_batched_rollout`).
 
     ``policy_fn(state, observation) -> f32[A*7]`` sees one environment (it is vmapped) and
     gets ``None`` as the observation when ``observe`` is False (physics-only rollouts skip
-    rendering). The whole rollout is one ``scan`` over control steps of a ``vmap`` over
-    environments.
+    rendering).
 
     keys: [B] PRNG keys -> state with [B] leading axes, Trajectory fields [B, T, ...].
     """
 
-    def one_step(state, obs):
+    def step_one(state, t):
+        obs = env.observe(state) if observe else None
         action = policy_fn(state, obs)
         nxt = env.step(state, action)
-        return nxt, action, env.success(nxt), env.progress(nxt)
+        return nxt, Trajectory(observation=obs, action=action, success=env.success(nxt), progress=env.progress(nxt))
 
-    def scan_body(states, _):
-        obs = jax.vmap(env.observe)(states) if observe else None
-        if observe:
-            nxt, action, succ, prog = jax.vmap(one_step)(states, obs)
-        else:
-            nxt, action, succ, prog = jax.vmap(lambda s: one_step(s, None))(states)
-        return nxt, (obs, action, succ, prog)
-
-    def run(keys):
-        states = jax.vmap(env.reset)(keys)
-        final, (obs, action, succ, prog) = jax.lax.scan(scan_body, states, None, length=num_steps)
-        swap = lambda x: jnp.swapaxes(x, 0, 1)  # [T, B] -> [B, T]
-        traj = Trajectory(
-            observation=jax.tree_util.tree_map(swap, obs) if observe else None,
-            action=swap(action),
-            success=swap(succ),
-            progress=swap(prog),
-        )
-        return final, traj
-
-    return batching.shard_envs(run, 1, devices=devices)
+    return make_batched_rollout(env.reset, step_one, num_steps, devices=devices)
 
 
 def rollout(env: RigEnv, policy_fn: PolicyFn, keys: jax.Array, num_steps: int, *, observe: bool = True):

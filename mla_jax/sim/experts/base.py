@@ -26,8 +26,8 @@ import flax.struct
 import jax
 import jax.numpy as jnp
 
-from mla_jax.sim import batching, control
-from mla_jax.sim.env import RigEnv, RigObservation, SimState
+from mla_jax.sim import control
+from mla_jax.sim.env import RigEnv, RigObservation, SimState, make_batched_rollout
 from mla_jax.sim.scene import ArmInfo
 
 MEMORY_SIZE = 4
@@ -176,7 +176,10 @@ def make_expert_rollout(env: RigEnv, expert: Expert, num_steps: int, *, observe:
     def clip(action):
         return jnp.concatenate([control.clip_action(action[7 * i : 7 * i + 7]) for i in range(env.num_arms)])
 
-    def one(carry, t):
+    def init_one(key):
+        return env.reset(key), initial_expert_state(), jax.random.fold_in(key, _NOISE_STREAM)
+
+    def step_one(carry, t):
         sim, es, noise_key = carry
         obs = env.observe(sim, render=render) if observe else None
         action, es_next = expert.act(es, sim)
@@ -184,29 +187,17 @@ def make_expert_rollout(env: RigEnv, expert: Expert, num_steps: int, *, observe:
         executed = action if noise is None else clip(action + noise.sample(jax.random.fold_in(noise_key, t),
                                                                            env.num_arms))
         nxt = env.step(sim, executed)
-        out = (obs, action, es.phase, env.success(nxt), env.progress(nxt), nxt.info, nxt.tactile)
+        out = ExpertTrajectory(observation=obs, action=action, phase=es.phase, success=env.success(nxt),
+                               progress=env.progress(nxt), info=nxt.info, tactile=nxt.tactile)
         return (nxt, es_next, noise_key), out
 
-    def run(keys):
-        sims = jax.vmap(env.reset)(keys)
-        ess = jax.vmap(lambda _: initial_expert_state())(keys)
-        noise_keys = jax.vmap(lambda k: jax.random.fold_in(k, _NOISE_STREAM))(keys)
-        step = jax.vmap(one, in_axes=((0, 0, 0), None))
-        (final, _, _), (obs, action, phase, succ, prog, info, tac) = jax.lax.scan(
-            step, (sims, ess, noise_keys), jnp.arange(num_steps)
-        )
-        swap = lambda x: jnp.swapaxes(x, 0, 1)
-        return final, ExpertTrajectory(
-            observation=jax.tree_util.tree_map(swap, obs) if observe else None,
-            action=swap(action),
-            phase=swap(phase),
-            success=swap(succ),
-            progress=swap(prog),
-            info=jax.tree_util.tree_map(swap, info),
-            tactile=swap(tac),
-        )
+    rollout = make_batched_rollout(init_one, step_one, num_steps, devices=devices)
 
-    return batching.shard_envs(run, 1, devices=devices)
+    def run(keys):
+        (final, _, _), traj = rollout(keys)
+        return final, traj
+
+    return run
 
 
 def episode_cut(phase, success, done_phase: int) -> tuple[int, bool]:
