@@ -37,6 +37,7 @@ import jax
 import numpy as np
 from tqdm import tqdm
 
+from mla_jax import viz
 from mla_jax.compile_cache import enable_compile_cache
 from mla_jax.errors import report_user_errors
 from mla_jax.evaluation import report as report_lib
@@ -181,9 +182,12 @@ def evaluate_task(args, name: str, out_dir: pathlib.Path) -> tuple[report_lib.Ta
         length += np.asarray(outcome.length)[:take].tolist()
         if i == 0 and args.videos > 0:
             for e in range(min(args.videos, take)):
-                view = video.render_view(env, np.asarray(outcome.qpos[e]), args.video_size)
-                frames = video.episode_video_frames(view, np.asarray(outcome.tactile[e]), np.asarray(outcome.actions[e]))
+                qpos, tactile, actions = (np.asarray(x[e]) for x in (outcome.qpos, outcome.tactile, outcome.actions))
+                frames = video.episode_video_frames(video.render_view(env, qpos, args.video_size), tactile, actions)
                 videos.append(video.write_video(out_dir / "videos" / f"{name}_{e:02d}.gif", frames))
+                # the same episode for the viewer (python -m mla_jax.viz OUT --episode e)
+                viz.save_evaluation_episode(out_dir / viz.EPISODES_DIR / f"{name}_{e:02d}.npz", name, qpos,
+                                            tactile, actions, bool(np.asarray(outcome.success)[e]))
     result = report_lib.summarize_task(name, success, progress, length)
     # the first batch includes compilation; the steady rate is over the others when there are any
     steady = timings[1:] or timings

@@ -79,30 +79,66 @@ def _action_panel(actions: np.ndarray, t: int, height: int, width: int) -> np.nd
     return panel
 
 
+def _positions(env, qpos: np.ndarray) -> np.ndarray:
+    qpos = np.asarray(qpos, np.float32)
+    nq = env.mj_model.nq
+    if qpos.ndim != 2 or qpos.shape[1] != nq:
+        raise ValueError(f"qpos must be f32[T, nq={nq}] for task {env.task.name!r}, got shape {qpos.shape}")
+    return qpos
+
+
+def _view_camera(env, size: int):
+    if size < 1:
+        raise ValueError(f"size must be a positive number of pixels, got {size}")
+    cam = env.scene.main_camera
+    return dataclasses.replace(cam, height=size, width=max(1, round(size * cam.width / cam.height)))
+
+
+def _posed(env, q: jax.Array) -> mjx.Data:
+    """The simulation data of positions ``q`` (kinematics and cameras; no dynamics)."""
+    m = env.mjx_model
+    return mjx.camlight(m, mjx.kinematics(m, mjx.make_data(m).replace(qpos=q)))
+
+
+def _to_uint8(rgb: jax.Array) -> jax.Array:
+    return jnp.round(jnp.clip(rgb, 0.0, 1.0) * 255.0).astype(jnp.uint8)  # as RigEnv.observe
+
+
 def render_view(env, qpos: np.ndarray, size: int = VIEW_SIZE) -> np.ndarray:
     """Renders ``env``'s main camera at ``size`` pixels high for each of ``qpos: f32[T, nq]``
     (the positions an evaluation recorded, ``EpisodeOutcome.qpos``) -> ``uint8[T, size, W, 3]``,
     W keeping the camera's aspect. The camera's pose and field of view are the policy's; only
     the resolution differs.
     """
-    qpos = np.asarray(qpos, np.float32)
-    nq = env.mj_model.nq
-    if qpos.ndim != 2 or qpos.shape[1] != nq:
-        raise ValueError(f"qpos must be f32[T, nq={nq}] for task {env.task.name!r}, got shape {qpos.shape}")
-    if size < 1:
-        raise ValueError(f"size must be a positive number of pixels, got {size}")
+    qpos = _positions(env, qpos)
+    view, m, cam_id = _view_camera(env, size), env.mjx_model, env.scene.camera_ids[0]
+    frame = jax.jit(lambda q: _to_uint8(camera_lib.render(m, _posed(env, q), view, cam_id)[0]))
+    return np.stack([np.asarray(frame(q)) for q in qpos])
+
+
+def render_observations(env, qpos: np.ndarray, size: int = VIEW_SIZE) -> tuple:
+    """For each of ``qpos: f32[T, nq]``: the main camera's image and depth at ``size`` pixels
+    high, and the point cloud the policy's camera gives (``env``'s resolution and workspace).
+    -> ``(uint8[T, size, W, 3], f32[T, size, W], [f32[N_t, 3]] * T)``, each cloud its kept points."""
+    qpos = _positions(env, qpos)
+    view, m, cam_id = _view_camera(env, size), env.mjx_model, env.scene.camera_ids[0]
     cam = env.scene.main_camera
-    view = dataclasses.replace(cam, height=size, width=max(1, round(size * cam.width / cam.height)))
-    m, cam_id = env.mjx_model, env.scene.camera_ids[0]
-    blank = mjx.make_data(m)
 
     @jax.jit
     def frame(q):
-        d = mjx.camlight(m, mjx.kinematics(m, blank.replace(qpos=q)))
-        rgb = camera_lib.render(m, d, view, cam_id)[0]
-        return jnp.round(jnp.clip(rgb, 0.0, 1.0) * 255.0).astype(jnp.uint8)  # as RigEnv.observe
+        d = _posed(env, q)
+        rgb, depth, _, _ = camera_lib.render(m, d, view, cam_id)
+        cloud, valid = camera_lib.camera_point_cloud(m, d, cam, cam_id, env.num_points, env.workspace)
+        return _to_uint8(rgb), depth, cloud, valid
 
-    return np.stack([np.asarray(frame(q)) for q in qpos])
+    images, depths, clouds = [], [], []
+    for q in qpos:
+        image, depth, cloud, valid = jax.device_get(frame(q))
+        images.append(image)
+        depths.append(depth)
+        # with fewer kept hits than points the cloud repeats its first point (all zeros with none)
+        clouds.append(cloud[:0] if valid == 0 else np.unique(cloud, axis=0) if valid < cloud.shape[0] else cloud)
+    return np.stack(images), np.stack(depths), clouds
 
 
 def episode_video_frames(frames: np.ndarray, tactile: np.ndarray, actions: np.ndarray | None = None,
