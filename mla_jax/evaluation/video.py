@@ -40,9 +40,10 @@ _ACTION_TRACES = (
 _TRACES = ((0, (230, 60, 60)), (6, (60, 110, 230)), (1, (240, 170, 50)), (7, (60, 190, 120)))
 
 
-def _panel(tactile: np.ndarray, t: int, height: int, width: int, scale: float) -> np.ndarray:
-    """Draws the traces of ``tactile: f32[T, A, 12]`` up to frame t into a uint8[height, width, 3] panel."""
-    num_steps, num_arms, _ = tactile.shape
+def _trace_panel(values: np.ndarray, colours, t: int, height: int, width: int, *, midline: bool = False) -> np.ndarray:
+    """Draws ``values: f32[T, A, S]`` (already scaled to [0, 1]; one row of traces per arm, one
+    trace per series) up to frame t into a uint8[height, width, 3] panel with a cursor at t."""
+    num_steps, num_arms, _ = values.shape
     panel = np.full((height, width, 3), 255, np.uint8)
     rows_per_arm = height // num_arms
     xs = np.linspace(0, width - 1, max(num_steps, 2)).astype(int)
@@ -50,33 +51,28 @@ def _panel(tactile: np.ndarray, t: int, height: int, width: int, scale: float) -
         top = arm * rows_per_arm
         bottom = top + rows_per_arm - 1
         panel[bottom, :] = 200
-        for index, colour in _TRACES:
+        if midline:
+            panel[(top + bottom) // 2, :] = 235
+        for series, colour in enumerate(colours):
             # a diverged simulation reads NaN: drawn at zero rather than crashing the report
-            values = np.clip(np.nan_to_num(tactile[: t + 1, arm, index] / scale), 0.0, 1.0)
-            ys = (bottom - values * (rows_per_arm - 2)).astype(int)
+            level = np.clip(np.nan_to_num(values[: t + 1, arm, series]), 0.0, 1.0)
+            ys = (bottom - level * (rows_per_arm - 2)).astype(int)
             panel[ys, xs[: t + 1]] = colour
         panel[top:bottom, xs[t]] = 120
     return panel
+
+
+def _panel(tactile: np.ndarray, t: int, height: int, width: int, scale: float) -> np.ndarray:
+    """The tactile traces (``_TRACES``) of ``tactile: f32[T, A, 12]``, ``scale`` newtons at the top."""
+    values = tactile[..., [index for index, _ in _TRACES]] / scale
+    return _trace_panel(values, [colour for _, colour in _TRACES], t, height, width)
 
 
 def _action_panel(actions: np.ndarray, t: int, height: int, width: int) -> np.ndarray:
-    """Draws ``actions: f32[T, A*7]`` up to frame t (see ``_ACTION_TRACES``) into a uint8 panel."""
-    num_steps = actions.shape[0]
-    num_arms = actions.shape[1] // ACTION_DIM_PER_ARM
-    panel = np.full((height, width, 3), 255, np.uint8)
-    rows_per_arm = height // num_arms
-    xs = np.linspace(0, width - 1, max(num_steps, 2)).astype(int)
-    for arm in range(num_arms):
-        top = arm * rows_per_arm
-        bottom = top + rows_per_arm - 1
-        panel[bottom, :] = 200
-        panel[(top + bottom) // 2, :] = 235  # zero motion
-        for index, colour, to_unit in _ACTION_TRACES:
-            values = np.clip(np.nan_to_num(to_unit(actions[: t + 1, arm * ACTION_DIM_PER_ARM + index])), 0.0, 1.0)
-            ys = (bottom - values * (rows_per_arm - 2)).astype(int)
-            panel[ys, xs[: t + 1]] = colour
-        panel[top:bottom, xs[t]] = 120
-    return panel
+    """The action traces (``_ACTION_TRACES``) of ``actions: f32[T, A*7]``, zero motion on the midline."""
+    per_arm = actions.reshape(actions.shape[0], -1, ACTION_DIM_PER_ARM)
+    values = np.stack([to_unit(per_arm[..., index]) for index, _, to_unit in _ACTION_TRACES], axis=-1)
+    return _trace_panel(values, [colour for _, colour, _ in _ACTION_TRACES], t, height, width, midline=True)
 
 
 def _positions(env, qpos: np.ndarray) -> np.ndarray:
