@@ -101,7 +101,7 @@ class EpisodeOutcome:
     # resolution afterwards (``evaluation.video.render_view``) without ray casting every step.
     qpos: Optional[jax.Array] = None  # f32[B, T, nq] the simulation's positions before each step
     tactile: Optional[jax.Array] = None  # f32[B, T, A, 12] the tactile features before each step
-    actions: Optional[jax.Array] = None  # f32[B, T, A*7] the action executed at each step
+    actions: Optional[jax.Array] = None  # f32[B, T, A*7] the controller's action at each step (the rig clips it)
 
 
 def _resize_intrinsics(k: jax.Array, from_hw: tuple[int, int], to_hw: tuple[int, int]) -> jax.Array:

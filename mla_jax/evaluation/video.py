@@ -1,4 +1,4 @@
-"""Episode videos with the tactile signals and the executed actions drawn beside the frames.
+"""Episode videos with the tactile signals and the policy's actions drawn beside the frames.
 
 The frames are rendered after the rollout from the recorded positions (:func:`render_view`), at
 a viewing resolution of the user's choice (256 px by default) whatever the policy's camera
@@ -8,8 +8,8 @@ The tactile panel plots, per arm, the normal force of the left and right pad (``
 indices 0 and 6 of the 12-value layout in ``mla_jax.types``) and their tangential force
 (``F_t``, indices 1 and 7) as traces over the episode, with a cursor at the current frame,
 so contact events (a stamp pressing, a grip tightening) are visible next to the image. The
-action panel plots, per arm, the executed hand motion (dx, dy, dz over +-5 cm per step) and
-the gripper command (0 closed, 1 open).
+action panel plots, per arm, the commanded hand motion (dx, dy, dz; the panel spans the rig's
++-5 cm per step) and the gripper command (0 closed, 1 open).
 """
 from __future__ import annotations
 
@@ -139,7 +139,7 @@ def render_observations(env, qpos: np.ndarray, size: int = VIEW_SIZE) -> tuple:
 
 def episode_video_frames(frames: np.ndarray, tactile: np.ndarray, actions: np.ndarray | None = None,
                          force_scale: float | None = None) -> np.ndarray:
-    """Frames ``uint8[T, H, W, 3]``, ``tactile f32[T, A, 12]`` and optionally the executed
+    """Frames ``uint8[T, H, W, 3]``, ``tactile f32[T, A, 12]`` and optionally the commanded
     ``actions f32[T, A*7]`` -> ``uint8[T, H, W + W (+ W), 3]``: the frame, the tactile panel and
     the action panel side by side."""
     tiled = tactile_video_frames(frames, tactile, force_scale)
