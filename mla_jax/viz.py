@@ -143,9 +143,7 @@ def record_evaluation_episode(eval_dir: str | pathlib.Path, index: int, out: str
         raise DataError(f"missing {missing} (not written by evaluate.py)", dataset=str(path))
     env = make_env(get_task(str(saved["task"])))
     images, depths, points = render_observations(env, saved["qpos"], size or VIEW_SIZE)
-    arms = env.num_arms
-    clip = jax.jit(lambda a: jax.numpy.concatenate(
-        [control.clip_action(a[ACTION_DIM_PER_ARM * i:ACTION_DIM_PER_ARM * (i + 1)]) for i in range(arms)]))
+    executed = np.asarray(jax.vmap(lambda a: control.clip_actions(a, env.num_arms))(saved["actions"]))
     rec = rr.RecordingStream("mla_jax_evaluation")
     rec.save(str(out))
     rec.log("instruction", rr.TextDocument(env.instruction), static=True)
@@ -156,9 +154,8 @@ def record_evaluation_episode(eval_dir: str | pathlib.Path, index: int, out: str
         rec.log("camera/depth", rr.DepthImage(depths[t], meter=1.0))
         rec.log("world/points", rr.Points3D(points[t]))
         _log_tactile(rr, rec, saved["tactile"][t])
-        commanded = saved["actions"][t]
-        _log_pose_scalars(rr, rec, "action/commanded", commanded)
-        _log_pose_scalars(rr, rec, "action/executed", np.asarray(clip(commanded)))
+        _log_pose_scalars(rr, rec, "action/commanded", saved["actions"][t])
+        _log_pose_scalars(rr, rec, "action/executed", executed[t])
     rec.flush()
     return pathlib.Path(out)
 

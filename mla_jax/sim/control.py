@@ -89,6 +89,11 @@ def clip_action(action: jax.Array) -> jax.Array:
     return jnp.concatenate([dp, drpy, jnp.clip(action[6:7], 0.0, 1.0)])
 
 
+def clip_actions(action: jax.Array, num_arms: int) -> jax.Array:
+    """``clip_action`` for each arm of ``action: f32[A*7]`` -> f32[A*7] (what the rig executes)."""
+    return jnp.concatenate([clip_action(action[7 * i : 7 * i + 7]) for i in range(num_arms)])
+
+
 def _dls_step(m: mjx.Model, d: mjx.Data, arm: ArmInfo, p_target, r_target) -> jax.Array:
     pos, mat = tcp_pose(d, arm)
     err = jnp.concatenate([p_target - pos, rotation_log(r_target @ mat.T)])
@@ -113,7 +118,7 @@ def ik_targets(m: mjx.Model, d: mjx.Data, arms: Sequence[ArmInfo], action: jax.A
     num_arms = len(arms)
     if action.shape != (num_arms * 7,):
         raise ValueError(f"action must have shape ({num_arms * 7},) for {num_arms} arm(s), got {action.shape}")
-    acts = [clip_action(action[7 * i : 7 * i + 7]) for i in range(num_arms)]
+    acts = clip_actions(action, num_arms).reshape(num_arms, 7)
     goals = []
     for arm, a in zip(arms, acts):
         pos, mat = tcp_pose(d, arm)

@@ -174,7 +174,7 @@ def make_expert_rollout(env: RigEnv, expert: Expert, num_steps: int, *, observe:
     noise = action_noise if action_noise is not None and action_noise.active else None
 
     def clip(action):
-        return jnp.concatenate([control.clip_action(action[7 * i : 7 * i + 7]) for i in range(env.num_arms)])
+        return control.clip_actions(action, env.num_arms)
 
     def init_one(key):
         return env.reset(key), initial_expert_state(), jax.random.fold_in(key, _NOISE_STREAM)
