@@ -65,6 +65,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="DDIM timesteps (default: the checkpoint's timestep_spacing)")
     p.add_argument("--execute-steps", type=int, default=None,
                    help="actions of each predicted chunk executed per policy call (default: the checkpoint's)")
+    p.add_argument("--ensemble", type=float, default=0.0, metavar="WEIGHT",
+                   help="chunks: temporal ensembling, the previous chunk's weight in [0, 1) on the steps it "
+                        "also predicted (0: off; 0.5 averages the two predictions)")
     p.add_argument("--execution", choices=rollout.EXECUTION_MODES, default=None,
                    help="'chunks' (per-step actions, k per call) or 'keyframes' (servo to each predicted keyframe); "
                         "default: 'keyframes' for checkpoints trained on keyframe actions, else 'chunks'")
@@ -94,6 +97,8 @@ def parse_args(argv=None) -> argparse.Namespace:
         p.error("--predictions needs --checkpoint")
     if args.episodes < 1 or args.batch < 1:
         p.error("--episodes and --batch must be >= 1")
+    if not 0.0 <= args.ensemble < 1.0:
+        p.error(f"--ensemble must be in [0, 1), got {args.ensemble}")
     if args.expert and args.execution == "keyframes":
         p.error("--execution keyframes needs a checkpoint (the scripted experts act per step)")
     return args
@@ -132,7 +137,7 @@ def controller_for(args, task, env, batch: int,
     execution = rollout.resolve_execution(args.execution, bundle.action_source)
     if execution == "chunks":
         return rollout.mla_policy_controller(bundle, env.instruction, batch, num_steps=steps,
-                                             execute_steps=args.execute_steps), execution
+                                             execute_steps=args.execute_steps, ensemble=args.ensemble), execution
     if args.execute_steps not in (None, 1):
         print(f"note: --execute-steps {args.execute_steps} is ignored with keyframe execution "
               "(each call's first action is the next keyframe)", file=sys.stderr)
@@ -237,6 +242,10 @@ def main(argv=None) -> int:
         "batch": args.batch,
         "seed": args.seed,
         "reset_keys": f"episodes of {args.demo_resets}" if args.demo_resets else "fresh (evaluation_keys)",
+        # the execution overrides (None: the checkpoint's own settings)
+        "overrides": {"ddim_steps": args.ddim_steps, "execute_steps": args.execute_steps,
+                      "execution": args.execution, "ensemble": args.ensemble, "no_ema": args.no_ema,
+                      "timestep_spacing": args.timestep_spacing},
         "speed": speeds,
     }
     path = report_lib.write_report(out_dir / "report.json", results, meta)

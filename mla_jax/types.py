@@ -154,6 +154,9 @@ class Batch:
     actions: jax.Array  # f32[B, H, D] normalized
     action_mask: jax.Array  # bool[B, H]
     future: Optional[FutureTargets] = None
+    # f32[B, O, 3]: the task objects' positions, normalized as the state's end-effector xyz (see
+    # ``mla_jax.data.samples``); only for the auxiliary object-position loss (training only)
+    object_position: Optional[jax.Array] = None
 
 
 def empty_observation(

@@ -55,6 +55,24 @@ def test_object_poses_follow_the_state_normalized_with_its_bounds(tmp_path):
     assert stats.state.q99[7] > stats.state.q01[7]  # the object x varies across episodes
 
 
+def test_object_positions_as_a_training_target(tmp_path):
+    """config.object_positions: the state stays the robot's, Batch.object_position carries each
+    object's xyz in the units of the normalized end-effector xyz."""
+    path = _write(tmp_path / "data", True)
+    cfg = DataConfig(datasets=(DatasetConfig("mla_rig_push", str(path), action_source="recorded", anchors="all"),),
+                     stats_cache_dir=str(tmp_path / "stats"), object_positions=True)
+    stats = dataset_statistics(cfg)["mla_rig_push"]
+    batch = next(iter(make_dataset(cfg, split="train", batch_size=FRAMES * 3, seed=0,
+                                   text_tokenizer=TextTokenizer.byte_level(), image_size=16, num_points=32, num_arms=1,
+                                   action_horizon=2, stage="sft", shuffle=False, repeat=False)))
+    assert batch.observation.state.shape == (3 * FRAMES, 7)
+    target = np.asarray(batch.object_position)
+    assert target.shape == (3 * FRAMES, OBJECTS, 3)
+    raw = np.stack([_pose(t, s) for s in range(3) for t in range(FRAMES)]).reshape(-1, OBJECTS, 7)[..., :3]
+    lo, hi = stats.state.lo[:3], stats.state.hi[:3]
+    np.testing.assert_allclose(target, 2 * (raw - lo) / (hi - lo) - 1, rtol=1e-5, atol=1e-5)
+
+
 def test_a_dataset_without_object_poses_is_refused_by_key(tmp_path):
     with pytest.raises(DataError, match="observation/object_pose"):
         _batch(_write(tmp_path / "data", False), tmp_path)

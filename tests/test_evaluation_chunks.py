@@ -89,3 +89,17 @@ def test_execute_steps_default_and_bounds():
     assert rollout.resolve_execute_steps(8, 8) == 8
     with pytest.raises(ValueError, match=r"execute_steps=9 must be in \[1, action_horizon=8\]"):
         rollout.resolve_execute_steps(9, 8)
+
+
+def test_ensemble_chunks_blends_the_previous_prediction_of_each_step():
+    # H = 6, k = 2: the previous call's actions 2, 3 predicted the steps this call executes.
+    chunk = jnp.arange(6, dtype=jnp.float32)[None, :, None] * jnp.ones((2, 1, 1))  # 0..5
+    previous = 10.0 + jnp.arange(6, dtype=jnp.float32)[None, :, None] * jnp.ones((2, 1, 1))  # 10..15
+    executed, (carry, has) = rollout.ensemble_chunks(chunk, previous, jnp.array([True, False]), 2, 0.25)
+    # row 0: 0.75 * [0, 1] + 0.25 * [12, 13] = [3, 4]; row 1 (no previous chunk): [0, 1]
+    np.testing.assert_allclose(executed[:, :, 0], [[3.0, 4.0], [0.0, 1.0]])
+    np.testing.assert_allclose(carry, chunk)
+    assert has.tolist() == [True, True]
+    # k = 5 > H - k = 1: only the first executed step has a previous prediction (previous[5])
+    executed, _ = rollout.ensemble_chunks(chunk, previous, jnp.array([True, True]), 5, 0.5)
+    np.testing.assert_allclose(executed[0, :, 0], [7.5, 1.0, 2.0, 3.0, 4.0])

@@ -180,6 +180,9 @@ class DataConfig:
       ``norm_stats.json`` (one dataset; used for the only dataset configured).
     privileged_state: append the recorded object poses (the rig's ``observation/object_pose``) to the
       robot state, for privileged policies that bypass perception.
+    object_positions: also deliver the recorded object positions as a training target
+      (``Batch.object_position``, for ``config.loss.object_position_weight``); the policy's inputs
+      do not change.
     action_bounds: the action normalization rule, 'quantile' ([q01, q99]) or 'minmax' ([min, max]);
       '' uses each dataset's registry default (``DatasetSpec.default_action_bounds``).
     cache_samples: keep every episode's processed samples in memory after the first pass (decoding,
@@ -200,6 +203,7 @@ class DataConfig:
     statistics_file: str = ""
     skip_bad_episodes: bool = False
     privileged_state: bool = False
+    object_positions: bool = False
     cache_samples: bool = False
     action_bounds: str = ""
 

@@ -229,7 +229,8 @@ def make_dataset(
             stage=stage, image_size=image_size, num_points=num_points, num_arms=num_arms,
             action_horizon=action_horizon, action_source=source, anchors=anchors, rotation=config.rotation,
             keyframes=resolve_keyframes(config, ds_cfg), point_cloud=config.point_cloud,
-            foreground=config.foreground, state_dim=state_dim, wrist_image=wrist_image)
+            foreground=config.foreground, state_dim=state_dim, wrist_image=wrist_image,
+            object_positions=config.object_positions)
         cache = config.cache_samples
         episodes = reader.episode_dataset(
             builder, reader.shard_split(split, process_index, process_count),
@@ -275,7 +276,7 @@ def _check_wrist_camera(ds_cfg: DatasetConfig, spec) -> None:
 def _episodes_to_samples(episodes, name, spec, stats, opts: SampleOptions, errors: list,
                          privileged: bool = False, skip_bad: bool = False) -> tf.data.Dataset:
     structure = episodes.element_spec
-    keys = sample_keys(opts.stage)
+    keys = sample_keys(opts.stage, opts.object_positions)
     tout = [_DTYPES.get(k, tf.float32) for k in keys]
     skipped = []  # the bad episodes' errors, counted in the log (skip_bad)
 
@@ -343,7 +344,7 @@ def _sample_shape(key: str, o: SampleOptions):
     shapes = {
         "future_image": (s, s, 3), "future_foreground": (s, s), "intrinsics": (3, 3), "extrinsics": (4, 4),
         "fingertip_pos": (a, 3), "future_point_cloud": (n, 3), "future_tactile": (a, TACTILE_DIM_PER_ARM),
-        "actions": (h, a * ACTION_DIM_PER_ARM), "action_mask": (h,),
+        "actions": (h, a * ACTION_DIM_PER_ARM), "action_mask": (h,), "object_position": (None, 3),
     }
     return (None,) + shapes.get(key, ())
 
@@ -381,4 +382,5 @@ def to_batch(b: Dict[str, np.ndarray], tokenizer, max_text_len: int, stage: str,
         future = FutureTargets(image=b["future_image"], foreground=b["future_foreground"],
                                point_cloud=b["future_point_cloud"], tactile=b["future_tactile"],
                                present=b["future_present"])
-    return Batch(observation=obs, actions=b["actions"], action_mask=b["action_mask"], future=future)
+    return Batch(observation=obs, actions=b["actions"], action_mask=b["action_mask"], future=future,
+                 object_position=b.get("object_position"))

@@ -41,6 +41,7 @@ class SampleOptions:
     foreground: ForegroundConfig = ForegroundConfig()
     state_dim: Optional[int] = None  # the model's state width (None: num_arms * 7)
     wrist_image: bool = False  # the model reads the wrist camera (else a 1x1 absent placeholder)
+    object_positions: bool = False  # emit 'object_position' (the auxiliary loss's target)
 
     def __post_init__(self):
         if self.stage not in STAGES:
@@ -147,8 +148,28 @@ def episode_samples(ep: Episode, stats: Optional[DatasetStatistics], opts: Sampl
         out["future_point_cloud"], _ = clouds.stack(nxt)
         out["future_tactile"], _ = _tactile(ep, nxt, opts.num_arms)
         out["future_present"] = present
+    if opts.object_positions:
+        out["object_position"] = object_positions(ep, anchors, stats)
     out["instruction"] = np.asarray([ep.instruction.encode("utf-8")] * s, dtype=object)
     return out
+
+
+def object_positions(ep: Episode, frames: np.ndarray, stats: Optional[DatasetStatistics]) -> np.ndarray:
+    """The task objects' positions at ``frames``: f32[S, O, 3], in the units of the normalized
+    state's first arm's end-effector xyz (the same affine map of [min, max] -> [-1, 1], not
+    clipped: an object may lie outside the hand's range), so the target and the state agree.
+
+    Raises ``DataError`` naming ``observation/object_pose`` when the dataset records no poses.
+    """
+    if ep.object_pose is None or ep.object_pose.shape[-1] % 7:
+        raise DataError("the object-position loss needs the object poses (xyz + quaternion each), which this "
+                        "dataset does not record: regenerate it with mla_jax.sim.make_demos",
+                        dataset=ep.dataset, episode=ep.episode_id, key="observation/object_pose")
+    xyz = ep.object_pose[frames].reshape(len(frames), -1, 7)[..., :3].astype(np.float32)
+    if stats is not None and stats.state is not None:
+        low, high = np.asarray(stats.state.lo[:3], np.float32), np.asarray(stats.state.hi[:3], np.float32)
+        xyz = 2.0 * (xyz - low) / np.maximum(high - low, 1e-6) - 1.0
+    return xyz.astype(np.float32)
 
 
 def _at(x: Optional[np.ndarray], i: int) -> Optional[np.ndarray]:
@@ -195,10 +216,12 @@ class _CloudCache:
         return np.stack([p for p, _ in pairs]), np.asarray([ok for _, ok in pairs], bool)
 
 
-def sample_keys(stage: str):
-    """The keys of ``episode_samples`` for a stage, in a fixed order."""
+def sample_keys(stage: str, object_positions: bool = False):
+    """The keys of ``episode_samples`` for a stage (and options), in a fixed order."""
     keys = ["image", "image_present", "wrist_image", "wrist_image_present", "state", "state_present", "intrinsics", "extrinsics", "fingertip_pos",
             "point_cloud", "point_cloud_present", "tactile", "tactile_present", "actions", "action_mask"]
     if stage == "post":
         keys += ["future_image", "future_foreground", "future_point_cloud", "future_tactile", "future_present"]
+    if object_positions:
+        keys.append("object_position")
     return keys + ["instruction"]

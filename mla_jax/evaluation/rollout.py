@@ -196,9 +196,17 @@ def policy_actions(model: MLAPolicy, bundle: PolicyBundle, params, rig: RigObser
 
 
 def mla_policy_controller(bundle: PolicyBundle, instruction: str, batch_size: Optional[int] = None,
-                          num_steps: int = 4, execute_steps: Optional[int] = None) -> Controller:
+                          num_steps: int = 4, execute_steps: Optional[int] = None,
+                          ensemble: float = 0.0) -> Controller:
     """The MLA policy as a Controller: tokenize once, then per call KV-cached DDIM -> the first
     ``execute_steps`` actions of the predicted chunk (default: the bundle's ``execute_steps``).
+
+    ``ensemble`` (temporal ensembling, as ACT does it; 0 = off): each call's chunk of H actions
+    covers the next H steps, so the previous call's actions k..H-1 predicted the steps this call
+    executes first. The executed action is ``(1 - ensemble) * new + ensemble * previous`` where
+    the previous call has a prediction for the step, the new one alone elsewhere (and on the first
+    call). Consecutive diffusion samples disagree (each draws fresh noise); averaging the two
+    predictions of a step smooths the switch between chunks without calling the policy more often.
 
     The instruction's ids are broadcast to whatever batch the controller is called with;
     ``batch_size`` is accepted for symmetry with other controllers and not needed.
@@ -206,20 +214,48 @@ def mla_policy_controller(bundle: PolicyBundle, instruction: str, batch_size: Op
     del batch_size
     cfg = bundle.config
     k = resolve_execute_steps(execute_steps or bundle.execute_steps, cfg.action_horizon)
+    if not 0.0 <= ensemble < 1.0:
+        raise ValueError(f"ensemble must be in [0, 1) (the previous chunk's weight), got {ensemble!r}")
+    horizon, width = cfg.action_horizon, cfg.action_dim
     # truncate as the training pipeline does (DataConfig.truncate_text), so the model sees the same ids
     tokens, mask = bundle.tokenizer.batch_encode([instruction], cfg.max_text_len, truncate=True)
     tokens, mask = jnp.asarray(tokens, jnp.int32), jnp.asarray(mask, bool)
     model = MLAPolicy(cfg)
+
+    def init(b):
+        if not ensemble:
+            return None
+        # the previous chunk f32[B, H, A*7] and whether there is one bool[B]
+        return jnp.zeros((b, horizon, width), jnp.float32), jnp.zeros((b,), bool)
 
     def act(carry, states: SimState, rig: RigObservation, keys: jax.Array):
         del states
         b = rig.image.shape[0]
         chunk = policy_actions(model, bundle, bundle.params, rig, jnp.broadcast_to(tokens, (b,) + tokens.shape[1:]),
                                jnp.broadcast_to(mask, (b,) + mask.shape[1:]), keys, num_steps)
-        return chunk[:, :k], carry
+        if not ensemble:
+            return chunk[:, :k], carry
+        return ensemble_chunks(chunk, *carry, k, ensemble)
 
     renders = bool(set(bundle.used_inputs) & {"image", "point_cloud"})
-    return Controller(init=lambda b: None, act=act, observes=True, actions_per_call=k, renders=renders)
+    return Controller(init=init, act=act, observes=True, actions_per_call=k, renders=renders)
+
+
+def ensemble_chunks(chunk: jax.Array, previous: jax.Array, has_previous: jax.Array, k: int,
+                    weight: float) -> tuple[jax.Array, tuple[jax.Array, jax.Array]]:
+    """Temporal ensembling of consecutive chunks (``mla_policy_controller(ensemble=...)``).
+
+    chunk, previous: f32[B, H, A] (this call's and the last call's predictions, each from its own
+    call's step); has_previous: bool[B]; k: steps executed per call. Returns the k actions to
+    execute f32[B, k, A], where each of the first min(k, H - k) is ``(1 - weight) * chunk[j] +
+    weight * previous[k + j]`` (the last call's prediction of the same step) for rows with a
+    previous chunk, and the new carry ``(chunk, True)``.
+    """
+    overlap = min(k, chunk.shape[1] - k)
+    w = jnp.where(has_previous, weight, 0.0)[:, None, None]
+    blended = (1.0 - w) * chunk[:, :overlap] + w * previous[:, k:k + overlap]
+    executed = jnp.concatenate([blended, chunk[:, overlap:k]], axis=1)
+    return executed, (chunk.astype(jnp.float32), jnp.ones(has_previous.shape, bool))
 
 
 def expert_controller(env: RigEnv) -> Controller:

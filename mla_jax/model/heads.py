@@ -1,4 +1,5 @@
-"""Contrastive projection heads: one MLP per modality, d -> d -> 256, then L2-normalized."""
+"""Training-only heads on the backbone's features: the contrastive projection heads (one MLP per
+modality, d -> d -> 256, then L2-normalized) and the auxiliary object-position readout."""
 from __future__ import annotations
 
 from typing import Sequence
@@ -55,3 +56,28 @@ class ContrastiveHeads(nn.Module):
             m: ProjectionHead(self.hidden_dim, self.out_dim, self.dtype, name=m)(features[m])
             for m in self.modalities
         }
+
+
+class ObjectPositionHead(nn.Module):
+    """Reads the task objects' positions off the backbone's last hidden states (an auxiliary
+    training loss: the policy's inputs do not change and evaluation never runs it).
+
+    One learned query per object attends over the real tokens (softmax of query . token / sqrt(d),
+    absent tokens masked), and a two-layer MLP maps the pooled feature to xyz.
+    hidden: f32[B, T, d]; mask: bool[B, T] -> f32[B, num_objects, 3].
+    """
+
+    num_objects: int
+    hidden_dim: int
+    dtype: jnp.dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, hidden: jax.Array, mask: jax.Array) -> jax.Array:
+        d = hidden.shape[-1]
+        queries = self.param("queries", nn.initializers.normal(stddev=0.02), (self.num_objects, d))
+        hidden = hidden.astype(jnp.float32)
+        scores = jnp.einsum("od,btd->bot", queries, hidden) / jnp.sqrt(jnp.float32(d))
+        scores = jnp.where(mask[:, None, :], scores, jnp.finfo(jnp.float32).min)
+        pooled = jnp.einsum("bot,btd->bod", jax.nn.softmax(scores, axis=-1), hidden)
+        x = nn.gelu(FlatDense(self.hidden_dim, dtype=self.dtype, name="fc1")(pooled.astype(self.dtype)))
+        return FlatDense(3, dtype=self.dtype, name="fc2")(x).astype(jnp.float32)

@@ -85,6 +85,11 @@ def default_config(stage: str) -> ml_collections.ConfigDict:
     c.loss.future_image_weight = future
     c.loss.future_point_cloud_weight = future
     c.loss.future_tactile_weight = future
+    # > 0: an auxiliary loss that reads the task objects' positions off the backbone's prefix states
+    # (model.heads.ObjectPositionHead; the dataset must record observation/object_pose): a training
+    # signal that makes the perception tokens locate the objects. Off in the paper's recipe.
+    c.loss.object_position_weight = 0.0
+    c.loss.num_objects = 0  # objects per task (the rig datasets' metadata.json 'num_objects')
     c.loss.pc_num_groups = 0  # 0: num_points // 16 (Point-MAE patches of the target cloud)
     c.loss.pc_group_size = 16
 

@@ -19,7 +19,8 @@ from mla_jax.types import TACTILE_DIM_PER_ARM, Batch, FutureTargets, Observation
 log = logging.getLogger(__name__)
 
 
-def synthetic_batch(model: MLAConfig, batch_size: int, seed: int, index: int, *, future: bool = True) -> Batch:
+def synthetic_batch(model: MLAConfig, batch_size: int, seed: int, index: int, *, future: bool = True,
+                    num_objects: int = 0) -> Batch:
     """Random but well-formed batch number ``index`` (a pure function of seed and index).
 
     FOR TESTS OF THE TRAINING MACHINERY ONLY: there is nothing to learn in it.
@@ -60,8 +61,9 @@ def synthetic_batch(model: MLAConfig, batch_size: int, seed: int, index: int, *,
             present=np.ones(b, bool),
         )
     actions = rng.uniform(-1, 1, (b, model.action_horizon, model.action_dim)).astype(f32)
+    positions = rng.uniform(-1, 1, (b, num_objects, 3)).astype(f32) if num_objects else None
     return Batch(observation=obs, actions=actions,
-                 action_mask=np.ones((b, model.action_horizon), bool), future=targets)
+                 action_mask=np.ones((b, model.action_horizon), bool), future=targets, object_position=positions)
 
 
 class BatchSource:
@@ -196,6 +198,7 @@ def data_config(config, model: MLAConfig, dirs):
     return DataConfig(datasets=tuple(datasets), max_text_len=model.max_text_len,
                       shuffle_buffer=int(config.data.shuffle_buffer),
                       privileged_state=bool(config.data.privileged_state),
+                      object_positions=float(config.loss.get("object_position_weight", 0.0)) > 0,
                       action_bounds=str(config.data.get("action_bounds", "")),
                       statistics_file=str(config.data.get("statistics_file", "")),
                       skip_bad_episodes=bool(config.data.get("skip_bad_episodes", False)),
@@ -215,7 +218,8 @@ def make_source(config, model: MLAConfig, *, start: int = 0, batch_size: Optiona
     if config.data.synthetic:
         future = config.stage == "post"
         lo = process_index * per_process
-        it = (_slice_batch(synthetic_batch(model, global_bs, int(config.seed), i, future=future),
+        objects = int(config.loss.num_objects) if float(config.loss.get("object_position_weight", 0.0)) > 0 else 0
+        it = (_slice_batch(synthetic_batch(model, global_bs, int(config.seed), i, future=future, num_objects=objects),
                            lo, lo + per_process) for i in itertools.count(start))
         return BatchSource(it, description="synthetic (test-only)")
     from mla_jax import data as data_lib

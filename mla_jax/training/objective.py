@@ -34,7 +34,7 @@ from mla_jax.losses import future as future_lib
 from mla_jax.model.config import MLAConfig
 from mla_jax.model.decoders import FutureDecoders
 from mla_jax.model.diffusion import DiffusionSchedule, make_schedule
-from mla_jax.model.heads import ContrastiveHeads
+from mla_jax.model.heads import ContrastiveHeads, ObjectPositionHead
 from mla_jax.training.augment import AugmentConfig, augment_observation
 from mla_jax.types import TACTILE_DIM_PER_ARM, Batch, Observation
 
@@ -47,6 +47,11 @@ class TrainModules:
     schedule: DiffusionSchedule
     model: MLAConfig
     config: ml_collections.ConfigDict
+    object_head: Optional[nn.Module] = None
+
+    @property
+    def uses_object_position(self) -> bool:
+        return self.object_head is not None
 
     @property
     def uses_contrastive(self) -> bool:
@@ -89,8 +94,15 @@ def build_modules(config: ml_collections.ConfigDict, model: MLAConfig, policy: n
             num_groups=g, group_size=m, num_arms=model.num_arms, tactile_dim=TACTILE_DIM_PER_ARM,
             width=int(config.decoders.width), num_layers=int(config.decoders.num_layers),
             num_heads=int(config.decoders.num_heads), dtype=dtype)
+    object_head = None
+    if float(config.loss.get("object_position_weight", 0.0)) > 0:
+        objects = int(config.loss.get("num_objects", 0))
+        if objects < 1:
+            raise ValueError("config.loss.object_position_weight > 0 needs config.loss.num_objects >= 1 "
+                             "(the task's objects; the rig datasets' metadata.json says 'num_objects')")
+        object_head = ObjectPositionHead(objects, hidden_dim=model.d_model, dtype=dtype)
     schedule = make_schedule(model.num_train_timesteps, model.beta_schedule)
-    return TrainModules(policy, heads, decoders, schedule, model, config)
+    return TrainModules(policy, heads, decoders, schedule, model, config, object_head)
 
 
 def stage_observation(obs: Observation, inputs) -> Observation:
@@ -174,5 +186,18 @@ def compute_losses(modules: TrainModules, params: dict, batch: Batch, rng: jax.A
         metrics.update({"future/image": l_img, "future/point_cloud": l_pc, "future/tactile": l_tac})
         total = (total + cfg.loss.future_image_weight * l_img
                  + cfg.loss.future_point_cloud_weight * l_pc + cfg.loss.future_tactile_weight * l_tac)
+    if modules.uses_object_position:
+        target = batch.object_position
+        objects = modules.object_head.num_objects
+        if target is None or target.shape[1:] != (objects, 3):
+            raise ValueError(f"the object-position loss needs batch.object_position f32[B, {objects}, 3] "
+                             f"(config.loss.num_objects={objects}), got "
+                             f"{None if target is None else tuple(target.shape)}")
+        prefix = model.prefix_len  # the observation's tokens: the head must find the objects there
+        pred = _apply(modules.object_head, params["object_head"], out.last_hidden[:b, :prefix],
+                      out.token_mask[:b, :prefix])
+        l_obj = jnp.mean(jnp.square(pred - target.astype(jnp.float32)))
+        metrics["object_position"] = l_obj
+        total = total + cfg.loss.object_position_weight * l_obj
     metrics["loss"] = total
     return total, metrics

@@ -38,6 +38,9 @@ def init_boxed_params(modules, rng: jax.Array, example) -> dict:
     if modules.uses_future:
         params["decoders"] = modules.decoders.init(
             d_rng, jnp.zeros((1, 2, d)), jnp.ones((1, 2), bool))["params"]
+    if modules.uses_object_position:
+        params["object_head"] = modules.object_head.init(
+            jax.random.fold_in(h_rng, 1), jnp.zeros((1, 2, d)), jnp.ones((1, 2), bool))["params"]
     return params
 
 
