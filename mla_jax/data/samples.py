@@ -156,7 +156,7 @@ def episode_samples(ep: Episode, stats: Optional[DatasetStatistics], opts: Sampl
 
 def object_positions(ep: Episode, frames: np.ndarray, stats: Optional[DatasetStatistics]) -> np.ndarray:
     """The task objects' positions at ``frames``: f32[S, O, 3], in the units of the normalized
-    state's first arm's end-effector xyz (the same affine map of [min, max] -> [-1, 1], not
+    state's first arm's end-effector xyz (the affine map of its bounds (low, high) to [-1, 1], not
     clipped: an object may lie outside the hand's range), so the target and the state agree.
 
     Raises ``DataError`` naming ``observation/object_pose`` when the dataset records no poses.
