@@ -4,9 +4,10 @@ reset keys and writes one CSV row per checkpoint.
     python scripts/success_curve.py --checkpoints RUN/train/checkpoints --task press_stamp \\
         [--steps 2000,4000] [--episodes 50] [--batch 25] [--out CSV] [-- extra evaluate.py args]
 
-Each checkpoint's report goes to ``<checkpoint>_eval/`` beside the CSV (default
-``<checkpoints>/../success_curve.csv``); a checkpoint whose report already exists is not rerun,
-so the script can be called again as a run saves more checkpoints.
+Each checkpoint's report goes to ``<step>_eval/`` beside the CSV (default
+``<checkpoints>/../success_curve.csv``); a checkpoint whose report already exists there is not
+rerun, so the script can be called again as a run saves more checkpoints (give another ``--out``
+for other evaluate.py arguments: the reports there are reused whatever they were run with).
 """
 from __future__ import annotations
 

@@ -168,6 +168,19 @@ def default_config(stage: str) -> ml_collections.ConfigDict:
     return c
 
 
+def object_position_objects(config: ml_collections.ConfigDict) -> int:
+    """The objects the auxiliary object-position loss predicts: ``config.loss.num_objects`` when
+    ``config.loss.object_position_weight`` > 0, else 0 (the loss is off). Raises ``ValueError``
+    when the loss is on and ``num_objects`` is not set."""
+    if float(config.loss.get("object_position_weight", 0.0)) <= 0:
+        return 0
+    objects = int(config.loss.get("num_objects", 0))
+    if objects < 1:
+        raise ValueError("config.loss.object_position_weight > 0 needs config.loss.num_objects >= 1 "
+                         "(the task's objects; the rig datasets' metadata.json says 'num_objects')")
+    return objects
+
+
 def model_config(config: ml_collections.ConfigDict) -> MLAConfig:
     """The :class:`MLAConfig` a training config describes."""
     m = config.model

@@ -14,6 +14,7 @@ import numpy as np
 
 from mla_jax.errors import ConfigError
 from mla_jax.model.config import MLAConfig
+from mla_jax.training.config import object_position_objects
 from mla_jax.types import TACTILE_DIM_PER_ARM, Batch, FutureTargets, Observation
 
 log = logging.getLogger(__name__)
@@ -198,7 +199,7 @@ def data_config(config, model: MLAConfig, dirs):
     return DataConfig(datasets=tuple(datasets), max_text_len=model.max_text_len,
                       shuffle_buffer=int(config.data.shuffle_buffer),
                       privileged_state=bool(config.data.privileged_state),
-                      object_positions=float(config.loss.get("object_position_weight", 0.0)) > 0,
+                      object_positions=object_position_objects(config) > 0,
                       action_bounds=str(config.data.get("action_bounds", "")),
                       statistics_file=str(config.data.get("statistics_file", "")),
                       skip_bad_episodes=bool(config.data.get("skip_bad_episodes", False)),
@@ -218,7 +219,7 @@ def make_source(config, model: MLAConfig, *, start: int = 0, batch_size: Optiona
     if config.data.synthetic:
         future = config.stage == "post"
         lo = process_index * per_process
-        objects = int(config.loss.num_objects) if float(config.loss.get("object_position_weight", 0.0)) > 0 else 0
+        objects = object_position_objects(config)
         it = (_slice_batch(synthetic_batch(model, global_bs, int(config.seed), i, future=future, num_objects=objects),
                            lo, lo + per_process) for i in itertools.count(start))
         return BatchSource(it, description="synthetic (test-only)")

@@ -36,6 +36,7 @@ from mla_jax.model.decoders import FutureDecoders
 from mla_jax.model.diffusion import DiffusionSchedule, make_schedule
 from mla_jax.model.heads import ContrastiveHeads, ObjectPositionHead
 from mla_jax.training.augment import AugmentConfig, augment_observation
+from mla_jax.training.config import object_position_objects
 from mla_jax.types import TACTILE_DIM_PER_ARM, Batch, Observation
 
 
@@ -94,13 +95,8 @@ def build_modules(config: ml_collections.ConfigDict, model: MLAConfig, policy: n
             num_groups=g, group_size=m, num_arms=model.num_arms, tactile_dim=TACTILE_DIM_PER_ARM,
             width=int(config.decoders.width), num_layers=int(config.decoders.num_layers),
             num_heads=int(config.decoders.num_heads), dtype=dtype)
-    object_head = None
-    if float(config.loss.get("object_position_weight", 0.0)) > 0:
-        objects = int(config.loss.get("num_objects", 0))
-        if objects < 1:
-            raise ValueError("config.loss.object_position_weight > 0 needs config.loss.num_objects >= 1 "
-                             "(the task's objects; the rig datasets' metadata.json says 'num_objects')")
-        object_head = ObjectPositionHead(objects, hidden_dim=model.d_model, dtype=dtype)
+    objects = object_position_objects(config)
+    object_head = ObjectPositionHead(objects, hidden_dim=model.d_model, dtype=dtype) if objects else None
     schedule = make_schedule(model.num_train_timesteps, model.beta_schedule)
     return TrainModules(policy, heads, decoders, schedule, model, config, object_head)
 
