@@ -72,11 +72,13 @@ case "$RUNG" in
     # tiny preset's gains 1.65x from the split (71 vs 43 ms at batch 64).
     # Augmentation (training.augment): a random image shift of up to IMAGE_SHIFT pixels and point
     # jitter of POINT_JITTER metres, so the policy cannot key on the exact pixels and points of
-    # its demonstrations (0 turns either off).
+    # its demonstrations (0 turns either off). POINT_POS=hand|world adds a Fourier embedding of each
+    # point token's centre (relative to the fingertips, or as it is) to the token.
     rung=(--config.model.preset="${PRESET:-rig}" --config.model.num_arms="$arms"
           --config.loss.contrastive_weight="${CONTRAST:-0.1}" --config.mesh.data="${MESH_DATA:-1}"
           --config.augment.image_shift="${IMAGE_SHIFT:-4}" --config.augment.point_jitter="${POINT_JITTER:-0.001}"
-          --config.augment.state_noise="${STATE_NOISE:-0.0}")
+          --config.augment.state_noise="${STATE_NOISE:-0.0}"
+          --config.model.point_position_embedding="${POINT_POS:-none}")
     # WRIST=1: the wrist camera as a second image input (its own 16 patch tokens)
     if [ "${WRIST:-0}" = 1 ]; then
       rung+=(--config.model.modalities="('point_cloud','image','wrist_image','tactile','state')")

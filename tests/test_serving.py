@@ -33,8 +33,7 @@ def test_wire_format_by_hand():
         msgpack_numpy.unpackb(b"\xc1not msgpack")
 
 
-@pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory):
+def _tiny_checkpoint(workdir, **overrides):
     """A tiny all-modality policy checkpoint with rig statistics and the byte-level tokenizer."""
     from mla_jax.data.normalization import Bounds, DatasetStatistics
     from mla_jax.tokenizers.text import TextTokenizer
@@ -43,8 +42,7 @@ def checkpoint(tmp_path_factory):
     from mla_jax.training.state import create_state
     from test_training import tiny_config
 
-    workdir = tmp_path_factory.mktemp("served")
-    config = tiny_config("sft", workdir, **{"model.action_horizon": 4, "mesh.data": 1})
+    config = tiny_config("sft", workdir, **{"model.action_horizon": 4, "mesh.data": 1, **overrides})
     built = setup(config)
     state = create_state(built.params, built.tx, 0, False)
     rng = np.random.default_rng(0)
@@ -59,6 +57,11 @@ def checkpoint(tmp_path_factory):
                force=True)
     saver.close()
     return workdir
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    return _tiny_checkpoint(tmp_path_factory.mktemp("served"))
 
 
 @pytest.fixture(scope="module")
@@ -90,6 +93,18 @@ def test_metadata_and_validation_name_the_key(policy):
             policy.validate(request)
     # LIBERO-style clients may send a wrist image: accepted, not used
     policy.validate({**good, "observation/wrist_image": good["observation/image"]})
+
+
+def test_hand_frame_policies_ask_for_the_fingertips_and_get_them(tmp_path):
+    served = ServedPolicy(_tiny_checkpoint(tmp_path, **{"model.point_position_embedding": "hand"}), max_batch=2)
+    assert "observation/fingertip_pos" in served.metadata()["observation"]
+    good = served.example_request()
+    assert good["observation/fingertip_pos"].shape == (1, 3)
+    with pytest.raises(RequestError, match=r"missing key\(s\) \['observation/fingertip_pos'\]"):
+        served.validate({k: v for k, v in good.items() if k != "observation/fingertip_pos"})
+    tips = np.array([[0.4, -0.1, 0.2]], np.float32)
+    rig, _, _ = served._stack([served.validate({**good, "observation/fingertip_pos": tips})], 2)
+    np.testing.assert_array_equal(rig.fingertip_pos, np.stack([tips, tips]))
 
 
 def test_batched_inference_equals_one_at_a_time_in_range(policy):

@@ -27,6 +27,11 @@ from mla_jax.types import ACTION_DIM_PER_ARM, MODALITY, MODALITY_SPECS, STATE_DI
 MODALITIES = tuple(spec.name for spec in MODALITY_SPECS)
 # The paper's inputs (the default): the wrist camera is an option (``'wrist_image'``).
 DEFAULT_MODALITIES = ("point_cloud", "image", "tactile", "state")
+# Where the point tokens' centres are embedded from (``MLAConfig.point_position_embedding``):
+# 'none' (the paper's tokenizer alone: absolute position reaches a token only through a linear
+# embedding of each raw point), 'world' (Fourier features of the centre in the input frame) or
+# 'hand' (of the centre relative to arm 0's fingertips, ``Observation.fingertip_pos``).
+POINT_POSITION_EMBEDDINGS = ("none", "world", "hand")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -37,7 +42,8 @@ class MLAConfig:
     first; it must equal the text tokenizer's ``bos_id`` (1 for LLaMA's SentencePiece model).
     ``modalities`` lists the observation token groups that exist in the sequence (a subset of
     :data:`MODALITIES`); a listed modality that is absent for a sample (``*_present`` False) still
-    occupies its slots, masked out.
+    occupies its slots, masked out. ``point_position_embedding`` adds an embedding of each point
+    token's centre to the token (:data:`POINT_POSITION_EMBEDDINGS`).
     """
 
     llama: LlamaConfig
@@ -59,6 +65,7 @@ class MLAConfig:
     timestep_spacing: str = "leading"
     modalities: tuple[str, ...] = DEFAULT_MODALITIES
     bos_id: int = 1
+    point_position_embedding: str = "none"
 
     def __post_init__(self):
         if isinstance(self.llama, Mapping):
@@ -109,6 +116,9 @@ class MLAConfig:
             raise ValueError(f"MLAConfig.prediction_type={self.prediction_type!r}; choose one of {PREDICTION_TYPES}")
         if self.timestep_spacing not in TIMESTEP_SPACINGS:
             raise ValueError(f"MLAConfig.timestep_spacing={self.timestep_spacing!r}; choose one of {TIMESTEP_SPACINGS}")
+        if self.point_position_embedding not in POINT_POSITION_EMBEDDINGS:
+            raise ValueError(f"MLAConfig.point_position_embedding={self.point_position_embedding!r}; choose one of "
+                             f"{POINT_POSITION_EMBEDDINGS}")
         if not isinstance(self.clip_sample, bool):
             raise ValueError(f"MLAConfig.clip_sample must be a bool, got {self.clip_sample!r}")
         if not 1 <= self.num_ddim_steps <= self.num_train_timesteps:

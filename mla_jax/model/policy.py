@@ -5,6 +5,8 @@ Sequence (static layout, see :func:`token_layout`)::
     [BOS][pc x Tp][img x Ti][wrist x Ti][tac x A][text x L][state][t][x x H]
     |<------------------- prefix (P tokens) ----------------->|<- suffix ->|
 
+* ``MLAConfig.point_position_embedding`` ('world' or 'hand') adds an embedding of each point
+  token's centre (:class:`PointPositionEmbedder`) to the token; 'none' is the paper's tokenizer.
 * Causal attention over the padding mask. A modality listed in ``config.modalities`` but absent
   for a sample (``*_present`` False) keeps its slots, filled with zero tokens and masked out;
   right-padded text tokens are masked out too. Modalities not in ``config.modalities`` have no
@@ -207,6 +209,35 @@ def timestep_embedding(t: jax.Array, dim: int = 256, max_period: float = 10000.0
     return jnp.concatenate([jnp.cos(args), jnp.sin(args)], axis=-1)
 
 
+def fourier_features(x: jax.Array, scale: float, num_frequencies: int) -> jax.Array:
+    """x: f32[..., 3] -> f32[..., 3 (1 + 2 F)] = cat[u, sin(2^k pi u), cos(2^k pi u) for k < F], u = x / scale.
+
+    NeRF's positional encoding: the octaves resolve positions finer than one smooth layer of the
+    raw coordinates can (the finest period is 2 scale / 2^(F-1))."""
+    u = x.astype(jnp.float32) / scale
+    angles = jnp.pi * u[..., None, :] * (2.0 ** jnp.arange(num_frequencies, dtype=jnp.float32))[:, None]
+    angles = angles.reshape(x.shape[:-1] + (-1,))
+    return jnp.concatenate([u, jnp.sin(angles), jnp.cos(angles)], axis=-1)
+
+
+class PointPositionEmbedder(nn.Module):
+    """positions: f32[B, T, 3] metres -> f32[B, T, d]: Fourier features (``scale`` 0.5 m, 6 octaves:
+    periods 1 m down to 3 cm) -> Linear -> GELU(tanh) -> Linear, the last starting near zero so the
+    tokenizer's tokens are what the policy first sees (Point-BERT's centre embedding, with octaves)."""
+
+    d_model: int
+    scale: float = 0.5
+    num_frequencies: int = 6
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, positions: jax.Array) -> jax.Array:
+        x = fourier_features(positions, self.scale, self.num_frequencies)
+        x = FlatDense(self.d_model, dtype=self.dtype, kernel_init=_XAVIER, name="fc1")(x.astype(self.dtype))
+        x = nn.gelu(x, approximate=True)
+        return FlatDense(self.d_model, dtype=self.dtype, kernel_init=_EMBED_INIT, name="fc2")(x)
+
+
 class TimestepEmbedder(nn.Module):
     """t: i32[B] -> one token f32[B, 1, d]: sinusoidal 256 -> Linear -> SiLU -> Linear."""
 
@@ -283,6 +314,8 @@ class MLAPolicy(nn.Module):
         for modality in cfg.modalities:
             name, make = _TOKENIZERS[modality]
             setattr(self, name, make(cfg, dt, pdt))
+        if cfg.point_position_embedding != "none" and "point_cloud" in cfg.modalities:
+            self.point_position_embedder = PointPositionEmbedder(d, dtype=dt)
         self.backbone = Llama(cfg.llama)
         self.action_embedder = ActionEmbedder(d, dt)
         self.timestep_embedder = TimestepEmbedder(d, dtype=dt)
@@ -313,6 +346,12 @@ class MLAPolicy(nn.Module):
             if modality == "point_cloud":
                 tokens, centers = tokens
                 centers = _masked(centers.astype(jnp.float32), present)
+                if cfg.point_position_embedding != "none":
+                    # 'hand': where each part of the scene is relative to the fingertips, the
+                    # offset a reaching action must close (arm 0's; zeros where not recorded)
+                    hand = cfg.point_position_embedding == "hand"
+                    origin = obs.fingertip_pos[:, :1].astype(jnp.float32) if hand else 0.0
+                    tokens = tokens + self.point_position_embedder(centers - origin).astype(tokens.dtype)
             add(_masked(tokens, present), jnp.broadcast_to(present[:, None], tokens.shape[:2]))
 
         add(self.backbone.embed(jnp.full((b, 1), cfg.bos_id, jnp.int32)), jnp.ones((b, 1), bool))

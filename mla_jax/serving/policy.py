@@ -17,6 +17,9 @@ key                            shape / dtype       when
 ``observation/tactile``        f32[A, 12]          policies that feel (the rig's tactile layout)
 ``observation/state``          f32[7 A]            always (per arm: xyz, Euler xyz, gripper)
 ``observation/object_pose``    f32[7 O]            privileged checkpoints (object xyz + quaternion)
+``observation/fingertip_pos``  f32[A, 3]           policies that embed the point tokens relative to
+                                                   the hand (``point_position_embedding='hand'``;
+                                                   world-frame midpoint of each arm's pads)
 ``prompt``                     str                 always (the instruction)
 ``observation/num_valid_points``  int              optional: real points before padding (default N)
 ``observation/wrist_image``    u8[H, W, 3]         wrist-camera policies (any H, W; resized); others
@@ -119,6 +122,8 @@ class ServedPolicy:
             specs["observation/wrist_image"] = FieldSpec("observation/wrist_image", (None, None, 3), "u8")
         if "point_cloud" in used:
             specs["observation/point_cloud"] = FieldSpec("observation/point_cloud", (None, 3), "f")
+            if cfg.point_position_embedding == "hand":
+                specs["observation/fingertip_pos"] = FieldSpec("observation/fingertip_pos", (a, 3), "f")
         if "tactile" in used:
             specs["observation/tactile"] = FieldSpec("observation/tactile", (a, TACTILE_DIM_PER_ARM), "f")
         if self.bundle.privileged_state:
@@ -209,7 +214,7 @@ class ServedPolicy:
             point_cloud=cloud, num_valid_points=np.array([r["observation/num_valid_points"] for r in padded], np.int32),
             tactile=field("observation/tactile", (a, TACTILE_DIM_PER_ARM)), state=field("observation/state", ()),
             joint_pos=np.zeros((size, 1), np.float32), joint_vel=np.zeros((size, 1), np.float32),
-            fingertip_pos=np.zeros((size, a, 3), np.float32),
+            fingertip_pos=field("observation/fingertip_pos", (a, 3)),
             intrinsics=np.broadcast_to(np.eye(3, dtype=np.float32), (size, 3, 3)),
             extrinsics=np.broadcast_to(np.eye(4, dtype=np.float32), (size, 4, 4)),
             object_pose=objects)

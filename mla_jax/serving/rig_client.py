@@ -24,7 +24,7 @@ from mla_jax.errors import ConfigError, report_user_errors
 
 _SENT = {"image": "observation/image", "point_cloud": "observation/point_cloud", "tactile": "observation/tactile",
          "state": "observation/state", "object_pose": "observation/object_pose",
-         "num_valid_points": "observation/num_valid_points"}
+         "fingertip_pos": "observation/fingertip_pos", "num_valid_points": "observation/num_valid_points"}
 
 
 def requests_from(rig, instruction: str, wanted: set) -> list[dict]:

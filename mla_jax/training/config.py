@@ -67,6 +67,9 @@ def default_config(stage: str) -> ml_collections.ConfigDict:
     c.model.clip_sample = False
     # DDIM timesteps at sampling: 'leading' ({75, 50, 25, 0}, the paper's), 'trailing' ({99, 74, 49, 24}) or 'iddpm'
     c.model.timestep_spacing = "leading"
+    # 'none' (the paper's point tokenizer), 'world' or 'hand': Fourier features of each point token's
+    # centre (in the input frame, or relative to the fingertips) embedded and added to the token
+    c.model.point_position_embedding = "none"
 
     c.inputs = STAGE_INPUTS[stage]
 
@@ -195,6 +198,7 @@ def model_config(config: ml_collections.ConfigDict) -> MLAConfig:
     extra["prediction_type"] = str(m.get("prediction_type", "epsilon"))
     extra["clip_sample"] = bool(m.get("clip_sample", False))
     extra["timestep_spacing"] = str(m.get("timestep_spacing", "leading"))
+    extra["point_position_embedding"] = str(m.get("point_position_embedding", "none"))
     return mla_config(m.preset, llama_overrides=llama, num_arms=int(m.num_arms),
                       action_horizon=int(m.action_horizon), **extra)
 
