@@ -53,11 +53,20 @@ class Expert:
     act: ``(ExpertState, SimState) -> (f32[A*7] action, ExpertState)``; pure and jittable.
     num_phases: the ``done`` phase is ``num_phases - 1``.
     phase_names: for logs and reports.
+    resume: ``SimState -> ExpertState``, the phase to take over an episode in from whatever state
+      something else (a policy) left it in (``mla_jax.sim.takeover``); pure and jittable. None:
+      the first phase, which is right while the task's objects are untouched (a held object is
+      let go there and grasped again).
     """
 
     act: Callable[[ExpertState, SimState], tuple]
     num_phases: int
     phase_names: tuple
+    resume: Optional[Callable[[SimState], ExpertState]] = None
+
+    def resume_state(self, sim: SimState) -> ExpertState:
+        """The expert state to take over ``sim`` in (``resume``, or the first phase)."""
+        return initial_expert_state() if self.resume is None else self.resume(sim)
 
     @property
     def done_phase(self) -> int:

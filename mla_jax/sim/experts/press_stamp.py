@@ -4,11 +4,14 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 from mla_jax.sim.env import RigEnv, SimState
-from mla_jax.sim.experts.base import Expert, ExpertState, advance, move_action, select, tcp, wrap_angle, wrap_half
+from mla_jax.sim.experts.base import (Expert, ExpertState, advance, initial_expert_state, move_action, select, tcp,
+                                      wrap_angle, wrap_half)
 from mla_jax.sim.tasks import press_stamp as task_mod
 from mla_jax.sim.tasks._common import body_yaw
 
 CARRY_Z = 0.17  # tcp height while carrying (metres)
+HELD_HEIGHT = 0.01  # the stamp's origin this far above the table (metres), near the hand: it is held
+HELD_REACH = 0.02  # the hand within this of the handle's grasp point (metres)
 
 
 def make_expert(env: RigEnv) -> Expert:
@@ -72,4 +75,17 @@ def make_expert(env: RigEnv) -> Expert:
         memory = es.memory.at[0].set(jnp.where(es.phase <= 1, yaw, es.memory[0]))
         return action, advance(es, select(es.phase, exits), memory)
 
-    return Expert(act=act, num_phases=len(names), phase_names=names)
+    def resume(sim: SimState) -> ExpertState:
+        """A stamp held off the table is carried on ('lift', or 'lift_off' once pressed) at the
+        hand's heading; otherwise the grasp starts again from 'above' (which opens the hand)."""
+        d = sim.data
+        pos, rpy = tcp(sim, arm)
+        stamp = d.xpos[stamp_id]
+        grasp = stamp + d.xmat[stamp_id].reshape(3, 3)[:, 2] * task_mod.GRASP_HEIGHT
+        held = (stamp[2] > HELD_HEIGHT) & (jnp.linalg.norm(pos - grasp) < HELD_REACH)
+        phase = jnp.where(held, jnp.where(sim.info["pressed"], names.index("lift_off"), names.index("lift")), 0)
+        start = initial_expert_state()
+        return ExpertState(phase=phase.astype(jnp.int32), timer=start.timer,
+                           memory=start.memory.at[0].set(jnp.where(held, rpy[2], 0.0)))
+
+    return Expert(act=act, num_phases=len(names), phase_names=names, resume=resume)
