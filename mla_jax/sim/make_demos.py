@@ -18,7 +18,7 @@ import argparse
 import sys
 import time
 from pathlib import Path
-from typing import Iterator, Optional
+from typing import Callable, Iterator, Optional
 
 import numpy as np
 
@@ -92,25 +92,65 @@ def split_episodes(traj, done_phase: int, seeds: np.ndarray, task, *, wrist: boo
 
     phase = np.asarray(traj.phase)
     success = np.asarray(traj.success)
-    obs = {k: np.asarray(getattr(traj.observation, k)) for k in _OBS_KEYS if wrist or k != "wrist_image"}
+    obs = observation_arrays(traj.observation, wrist=wrist)
     action = np.asarray(traj.action)
     episodes = []
     for i in range(phase.shape[0]):
         end, ok = episode_cut(phase[i], success[i], done_phase)
-        if not ok:
-            episodes.append(None)
-            continue
-        episodes.append(
-            {
-                "observation": {k: v[i, :end] for k, v in obs.items()},
-                "action": action[i, :end],
-                "language_instruction": task.instruction,
-                "task": task.name,
-                "seed": int(seeds[i]),
-                "success": True,
-            }
-        )
+        episodes.append(demo_episode(obs, action, i, 0, end, task, seeds[i]) if ok else None)
     return episodes
+
+
+def observation_arrays(observation, *, wrist: bool) -> dict:
+    """The stored observation fields of a batched ``RigObservation`` as numpy ``[B, T, ...]``
+    arrays (``wrist_image`` only when ``wrist``)."""
+    return {k: np.asarray(getattr(observation, k)) for k in _OBS_KEYS if wrist or k != "wrist_image"}
+
+
+def demo_episode(obs: dict, action: np.ndarray, i: int, start: int, end: int, task, seed) -> dict:
+    """Row ``i``'s frames ``start .. end - 1`` of batched ``observation_arrays`` and actions
+    f32[B, T, A*7] as a successful episode for the RLDS writer."""
+    return {
+        "observation": {k: v[i, start:end] for k, v in obs.items()},
+        "action": action[i, start:end],
+        "language_instruction": task.instruction,
+        "task": task.name,
+        "seed": int(seed),
+        "success": True,
+    }
+
+
+def collect_episodes(run_batch: Callable[[int], list], num_episodes: int, batch_size: int, max_attempts: int,
+                     counts: dict, *, desc: str, progress: bool,
+                     none_kept: Callable[[int], str]) -> Iterator[dict]:
+    """Yields the first ``num_episodes`` episodes of successive batches, for a lazy writer.
+
+    ``run_batch(start)`` runs the ``batch_size`` episodes ``start ..`` and returns a list of
+    episode dicts, with None for each failure (episodes it drops silently count only as
+    attempted); batches run while fewer than ``num_episodes`` are kept and fewer than
+    ``max_attempts`` attempted. ``counts`` (``attempted``, ``failed``, ``kept``) is updated in
+    place, for the caller's summary and metadata. Raises ``RuntimeError(none_kept(attempted))``
+    when no episode is kept.
+    """
+    from tqdm import tqdm
+
+    bar = tqdm(total=num_episodes, desc=desc, unit="ep", disable=not progress)
+    try:
+        while counts["kept"] < num_episodes and counts["attempted"] < max_attempts:
+            batch = run_batch(counts["attempted"])
+            counts["attempted"] += batch_size
+            for ep in batch:
+                if ep is None:
+                    counts["failed"] += 1
+                elif counts["kept"] < num_episodes:
+                    counts["kept"] += 1
+                    bar.update(1)
+                    yield ep
+            bar.set_postfix(failed=counts["failed"], attempted=counts["attempted"])
+    finally:
+        bar.close()
+    if counts["kept"] == 0:
+        raise RuntimeError(none_kept(counts["attempted"]))
 
 
 def generate_demos(task_name: str, num_episodes: int, out_dir, *, batch_size: int = 16, seed: int = 0,
@@ -130,7 +170,6 @@ def generate_demos(task_name: str, num_episodes: int, out_dir, *, batch_size: in
     """
     import mla_jax  # noqa: F401  (XLA flags before jax)
     import jax
-    from tqdm import tqdm
 
     from mla_jax.sim import env as env_lib, experts, rlds_writer
     from mla_jax.sim.tasks import get_task
@@ -154,29 +193,15 @@ def generate_demos(task_name: str, num_episodes: int, out_dir, *, batch_size: in
     counts = {"attempted": 0, "failed": 0, "kept": 0}
     t0 = time.time()
 
-    def episodes() -> Iterator[dict]:
-        bar = tqdm(total=num_episodes, desc=f"demos {task_name}", unit="ep", disable=not progress)
-        try:
-            while counts["kept"] < num_episodes and counts["attempted"] < max_attempts:
-                seeds = episode_seeds(seed, counts["attempted"], batch_size)
-                keys = jax.vmap(jax.random.PRNGKey)(seeds)
-                _, traj = run(keys)
-                counts["attempted"] += batch_size
-                for ep in split_episodes(traj, expert.done_phase, seeds, task, wrist=wrist):
-                    if ep is None:
-                        counts["failed"] += 1
-                    elif counts["kept"] < num_episodes:
-                        counts["kept"] += 1
-                        bar.update(1)
-                        yield ep
-                bar.set_postfix(failed=counts["failed"], attempted=counts["attempted"])
-        finally:
-            bar.close()
-        if counts["kept"] == 0:
-            raise RuntimeError(f"task {task_name!r}: the expert failed all {counts['attempted']} episodes")
+    def run_batch(start: int) -> list:
+        seeds = episode_seeds(seed, start, batch_size)
+        _, traj = run(jax.vmap(jax.random.PRNGKey)(seeds))
+        return split_episodes(traj, expert.done_phase, seeds, task, wrist=wrist)
 
     path = write_dataset(
-        episodes(),
+        collect_episodes(run_batch, num_episodes, batch_size, max_attempts, counts, desc=f"demos {task_name}",
+                         progress=progress,
+                         none_kept=lambda n: f"task {task_name!r}: the expert failed all {n} episodes"),
         out_dir,
         rlds_writer.dataset_name(task_name),
         image_hw=(cam.height, cam.width),

@@ -29,13 +29,12 @@ import argparse
 import sys
 import time
 from pathlib import Path
-from typing import Iterator, Optional
+from typing import Optional
 
 import numpy as np
 
 from mla_jax.errors import report_user_errors
 
-SEED_STRIDE = 1_000_000
 _DATASET_SUFFIX = "_takeover"
 
 
@@ -154,13 +153,13 @@ def generate_takeover_demos(checkpoint, task_name: str, num_episodes: int, out_d
     ``num_episodes``, ``num_attempted``, ``num_failed``, ``num_policy_done``, ``seconds``)."""
     import mla_jax  # noqa: F401  (XLA flags before jax)
     import jax
-    from tqdm import tqdm
 
     from mla_jax.errors import ConfigError
     from mla_jax.evaluation import rollout
     from mla_jax.evaluation.bundle import load_policy_bundle
     from mla_jax.sim import env as env_lib, experts, rlds_writer
-    from mla_jax.sim.make_demos import _OBS_KEYS, episode_seeds
+    from mla_jax.sim.make_demos import (SEED_STRIDE, collect_episodes, demo_episode, episode_seeds,
+                                        observation_arrays)
     from mla_jax.sim.tasks import get_task
     from mla_jax.training.checkpoints import CheckpointMismatchError
 
@@ -189,50 +188,35 @@ def generate_takeover_demos(checkpoint, task_name: str, num_episodes: int, out_d
     cam = env.scene.main_camera
     t_start = time.time()
 
-    def episodes() -> Iterator[dict]:
-        bar = tqdm(total=num_episodes, desc=f"takeover {task_name}", unit="ep", disable=not progress)
-        try:
-            while counts["kept"] < num_episodes and counts["attempted"] < max_attempts:
-                seeds = episode_seeds(seed, counts["attempted"], batch_size)
-                keys = jax.vmap(jax.random.PRNGKey)(seeds)
-                draw = jax.random.fold_in(jax.random.PRNGKey(seed), 7_000_000 + counts["attempted"])
-                takeover = np.asarray(jax.random.randint(draw, (batch_size,), lo, hi + 1))
-                out = jax.device_get(run(keys, takeover, jax.random.fold_in(draw, 1)))
-                counts["attempted"] += batch_size
-                obs = {key: np.asarray(getattr(out["observation"], key)) for key in _OBS_KEYS
-                       if wrist or key != "wrist_image"}
-                for i in range(batch_size):
-                    t0 = int(takeover[i])
-                    if t0 > 0 and out["success"][i, t0 - 1]:
-                        counts["policy_done"] += 1
-                        continue
-                    span = cut_takeover_episode(out["phase"][i], out["success"][i], t0, expert.done_phase)
-                    if span is None:
-                        counts["failed"] += 1
-                        continue
-                    if counts["kept"] >= num_episodes:
-                        continue
-                    s, e = span
-                    counts["kept"] += 1
-                    takeovers.append(t0)
-                    bar.update(1)
-                    yield {"observation": {key: v[i, s:e] for key, v in obs.items()}, "action": out["action"][i, s:e],
-                           "language_instruction": task.instruction, "task": task.name, "seed": int(seeds[i]),
-                           "success": True}
-                bar.set_postfix(failed=counts["failed"], policy_done=counts["policy_done"])
-        finally:
-            bar.close()
-        if counts["kept"] == 0:
-            raise RuntimeError(f"task {task_name!r}: the expert completed none of {counts['attempted']} takeovers")
+    def run_batch(start: int) -> list:
+        seeds = episode_seeds(seed, start, batch_size)
+        draw = jax.random.fold_in(jax.random.PRNGKey(seed), 7_000_000 + start)
+        takeover = np.asarray(jax.random.randint(draw, (batch_size,), lo, hi + 1))
+        out = jax.device_get(run(jax.vmap(jax.random.PRNGKey)(seeds), takeover, jax.random.fold_in(draw, 1)))
+        obs = observation_arrays(out["observation"], wrist=wrist)
+        batch = []
+        for i in range(batch_size):
+            t0 = int(takeover[i])
+            if t0 > 0 and out["success"][i, t0 - 1]:
+                counts["policy_done"] += 1  # neither kept nor failed
+                continue
+            span = cut_takeover_episode(out["phase"][i], out["success"][i], t0, expert.done_phase)
+            if span is not None:
+                takeovers.append(t0)
+            batch.append(None if span is None else demo_episode(obs, out["action"], i, *span, task, seeds[i]))
+        return batch
 
     path = rlds_writer.write_rlds_dataset(
-        episodes(), out_dir, dataset_name(task_name), image_hw=(cam.height, cam.width), num_arms=task.num_arms,
+        collect_episodes(run_batch, num_episodes, batch_size, max_attempts, counts, desc=f"takeover {task_name}",
+                         progress=progress,
+                         none_kept=lambda n: f"task {task_name!r}: the expert completed none of {n} takeovers"),
+        out_dir, dataset_name(task_name), image_hw=(cam.height, cam.width), num_arms=task.num_arms,
         num_points=env.num_points, num_objects=env.num_objects, overwrite=overwrite,
         description=(f"Expert takeovers of a policy's episodes of the MLA rig task {task_name!r}: "
                      f"{task.instruction}. The frames after the takeover, with the scripted expert's actions."),
         final_metadata=lambda: {"episodes_attempted": counts["attempted"], "takeovers_failed": counts["failed"],
                                 "policy_succeeded_before_takeover": counts["policy_done"],
-                                "takeover_steps": takeovers},
+                                "takeover_steps": takeovers[:counts["kept"]]},  # the kept episodes' (the first ones)
         task=task_name, instruction=task.instruction, control_dt=env.control_dt,
         physics_timestep=env.scene.physics.timestep, camera=cam.name, run_seed=seed, seed_stride=SEED_STRIDE,
         takeover_policy=str(checkpoint), takeover_range=[lo, hi], action_noise={"pos": 0.0, "rot": 0.0},
