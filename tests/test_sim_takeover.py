@@ -55,6 +55,31 @@ def test_takeover_hands_over_to_the_expert_where_asked_and_resumes_a_held_stamp(
     assert int(expert.resume_state(env.reset(keys[0])).phase) == 0
 
 
+@pytest.mark.slow  # two rollout compiles (one rendering every step), ~4 min on 2 cores
+def test_lift_fragile_expert_takes_over_a_held_box_without_letting_go():
+    from mla_jax.evaluation.rollout import expert_controller
+
+    env = env_lib.make_env(get_task("lift_fragile"))
+    expert = experts.make_expert(env)
+    names = expert.phase_names
+    steps = env.task.episode_length
+    keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(2))
+    _, ref = experts.make_expert_rollout(env, expert, steps, observe=False)(keys)
+    phases = np.asarray(ref.phase[0])
+    lifting = int(np.argmax(phases == names.index("lift"))) + 3  # a few steps into the lift: the box is held up
+    assert phases[lifting] == names.index("lift")
+    grip_held = float(np.asarray(ref.action[0, lifting, 6]))
+    # the expert itself drives env 0 up to the middle of its lift, then takes over as if from a
+    # policy; env 1 is taken over at reset
+    out = jax.device_get(takeover.make_takeover_rollout(env, expert_controller(env), expert, steps)(
+        keys, np.array([lifting, 0]), jax.random.PRNGKey(0)))
+    assert out["phase"][0, lifting] == names.index("squeeze")  # resumed in the grip, not from 'above'
+    after = out["action"][0, lifting:, 6]
+    np.testing.assert_allclose(after, grip_held, atol=1e-6)  # the force rule is met: the same grip, never opened
+    assert out["success"][0, -1] and out["success"][1, -1]
+    assert out["phase"][1, 0] == 0
+
+
 def test_shared_statistics_give_the_takeovers_the_checkpoints_normalization(tmp_path):
     from mla_jax.data.normalization import load_stats
     from mla_jax.training.checkpoints import CheckpointError, load_policy_checkpoint
