@@ -55,7 +55,7 @@ def test_takeover_hands_over_to_the_expert_where_asked_and_resumes_a_held_stamp(
     assert int(expert.resume_state(env.reset(keys[0])).phase) == 0
 
 
-@pytest.mark.slow  # two rollout compiles (one rendering every step), ~4 min on 2 cores
+@pytest.mark.slow  # two rollout compiles (one rendering every step), 7 min on 2 busy cores
 def test_lift_fragile_expert_takes_over_a_held_box_without_letting_go():
     from mla_jax.evaluation.rollout import expert_controller
 
