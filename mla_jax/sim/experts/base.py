@@ -87,6 +87,20 @@ def tcp(sim: SimState, arm: ArmInfo) -> tuple:
     return pos, control.mat_to_euler_xyz(mat)
 
 
+PINCH_REACH = 0.02  # the tcp (between the pads) within this of the held point (metres) ...
+PINCH_FORCE = 0.2  # ... and both pads pressing with this normal force (newtons): the object is pinched
+
+
+def pinched(sim: SimState, arm: ArmInfo, point: jax.Array, arm_index: int = 0) -> jax.Array:
+    """Whether arm ``arm_index`` (``arm`` its ids) holds an object at ``point`` f32[3] between its
+    pads: the tcp within ``PINCH_REACH`` of it and each pad's normal force over ``PINCH_FORCE``
+    (tactile values 0 and 6 of the arm: left and right pad). Resume rules use it to carry on
+    with a grasp a policy made instead of letting go. -> bool[]"""
+    pos, _ = tcp(sim, arm)
+    both_pads = jnp.minimum(sim.tactile[arm_index, 0], sim.tactile[arm_index, 6])
+    return (jnp.linalg.norm(pos - point) < PINCH_REACH) & (both_pads > PINCH_FORCE)
+
+
 def move_action(pos, rpy, target_pos, target_rpy, grip, max_step, max_rot=0.15) -> jax.Array:
     """One arm's action towards a target pose, at most ``max_step`` metres and ``max_rot`` rad.
 

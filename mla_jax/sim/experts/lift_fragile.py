@@ -4,16 +4,14 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 from mla_jax.sim.env import RigEnv, SimState
-from mla_jax.sim.experts.base import (Expert, ExpertState, advance, initial_expert_state, move_action, select, tcp,
-                                      wrap_angle, wrap_quarter)
+from mla_jax.sim.experts.base import (Expert, ExpertState, advance, initial_expert_state, move_action, pinched, select,
+                                      tcp, wrap_angle, wrap_quarter)
 from mla_jax.sim.scene import FINGER_RANGE
 from mla_jax.sim.tasks import lift_fragile as task_mod
 from mla_jax.sim.tasks._common import body_yaw
 
 GRIP_TARGET = 3.5  # newtons: firm enough to lift 80 g with friction 1.5, half the break force
 GRIP_RAMP = 0.025  # gripper command closed per control step while squeezing (1 mm of finger travel)
-HELD_REACH = 0.02  # the pads' midpoint within this of the box's centre (metres) ...
-PINCH_FORCE = 0.2  # ... and both pads pressing on it with this normal force (newtons): it is pinched
 
 
 def make_expert(env: RigEnv) -> Expert:
@@ -67,13 +65,12 @@ def make_expert(env: RigEnv) -> Expert:
         'above' (which opens the hand). Opening a good grip would teach a policy to let go
         where the demonstrations hold on."""
         d = sim.data
-        pos, rpy = tcp(sim, arm)
-        both_pads = jnp.minimum(sim.tactile[0, 0], sim.tactile[0, 6])  # normal force of each pad (N)
-        pinched = (jnp.linalg.norm(pos - d.xpos[body]) < HELD_REACH) & (both_pads > PINCH_FORCE)
+        _, rpy = tcp(sim, arm)
+        held = pinched(sim, arm, d.xpos[body])  # the box's centre between the pads
         command = d.ctrl[arm.gripper_actuator_id] / FINGER_RANGE  # the gripper command in [0, 1] last applied
         start = initial_expert_state()
-        memory = start.memory.at[0].set(jnp.where(pinched, rpy[2], 0.0)).at[1].set(jnp.where(pinched, command, 0.0))
-        return ExpertState(phase=jnp.where(pinched, names.index("squeeze"), 0).astype(jnp.int32), timer=start.timer,
+        memory = start.memory.at[0].set(jnp.where(held, rpy[2], 0.0)).at[1].set(jnp.where(held, command, 0.0))
+        return ExpertState(phase=jnp.where(held, names.index("squeeze"), 0).astype(jnp.int32), timer=start.timer,
                            memory=memory)
 
     return Expert(act=act, num_phases=len(names), phase_names=names, resume=resume)

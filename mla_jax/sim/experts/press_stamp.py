@@ -4,15 +4,13 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 from mla_jax.sim.env import RigEnv, SimState
-from mla_jax.sim.experts.base import (Expert, ExpertState, advance, initial_expert_state, move_action, select, tcp,
-                                      wrap_angle, wrap_half)
+from mla_jax.sim.experts.base import (Expert, ExpertState, advance, initial_expert_state, move_action, pinched, select,
+                                      tcp, wrap_angle, wrap_half)
 from mla_jax.sim.tasks import press_stamp as task_mod
 from mla_jax.sim.tasks._common import body_yaw
 
 CARRY_Z = 0.17  # tcp height while carrying (metres)
 HELD_HEIGHT = 0.01  # the stamp's origin this far above the table (metres): it is off the table
-HELD_REACH = 0.02  # the hand within this of the handle's grasp point (metres) ...
-PINCH_FORCE = 0.2  # ... and both pads pressing on it with this normal force (newtons): it is pinched
 
 
 def make_expert(env: RigEnv) -> Expert:
@@ -83,15 +81,14 @@ def make_expert(env: RigEnv) -> Expert:
         (which opens the hand). Releasing a good grasp would teach a policy to let go where
         the demonstrations hold on."""
         d = sim.data
-        pos, rpy = tcp(sim, arm)
+        _, rpy = tcp(sim, arm)
         stamp = d.xpos[stamp_id]
         grasp = stamp + d.xmat[stamp_id].reshape(3, 3)[:, 2] * task_mod.GRASP_HEIGHT
-        both_pads = jnp.minimum(sim.tactile[0, 0], sim.tactile[0, 6])  # normal force of each pad (N)
-        pinched = (jnp.linalg.norm(pos - grasp) < HELD_REACH) & (both_pads > PINCH_FORCE)
+        held = pinched(sim, arm, grasp)  # the handle's grasp point between the pads
         held_phase = jnp.where(sim.info["pressed"], names.index("lift_off"),
                                jnp.where(stamp[2] > HELD_HEIGHT, names.index("lift"), names.index("close")))
         start = initial_expert_state()
-        return ExpertState(phase=jnp.where(pinched, held_phase, 0).astype(jnp.int32), timer=start.timer,
-                           memory=start.memory.at[0].set(jnp.where(pinched, rpy[2], 0.0)))
+        return ExpertState(phase=jnp.where(held, held_phase, 0).astype(jnp.int32), timer=start.timer,
+                           memory=start.memory.at[0].set(jnp.where(held, rpy[2], 0.0)))
 
     return Expert(act=act, num_phases=len(names), phase_names=names, resume=resume)
