@@ -2,6 +2,7 @@
 
     python evaluate.py --checkpoint WORKDIR --tasks press_stamp,lift_fragile --episodes 20 --batch 8
     python evaluate.py --expert --tasks press_stamp --episodes 8          # the scripted experts
+    python evaluate.py --expert --blind tactile --tasks wipe_board_hidden  # their touch-blind variants
     python evaluate.py --checkpoint WORKDIR --tasks press_stamp --baseline  # + the Python-loop baseline
     python evaluate.py --checkpoint POST_WORKDIR --predictions 4 [--data DIR]  # next-keyframe figures
     python evaluate.py --checkpoint WORKDIR --tasks lift_fragile --execution keyframes [--keyframe-timeout 15]
@@ -50,6 +51,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--checkpoint", type=pathlib.Path, help="training workdir or one checkpoint step folder")
     src.add_argument("--expert", action="store_true", help="evaluate the tasks' scripted experts instead")
+    p.add_argument("--blind", choices=("tactile",), default=None,
+                   help="with --expert: the touch-blind expert (its force decisions replaced by the nominal "
+                        "episode's; tasks with hidden physics, mla_jax.sim.experts.BLIND_EXPERTS)")
     p.add_argument("--tasks", default="", help="comma-separated task names (required unless --predictions)")
     p.add_argument("--episodes", type=int, default=10, help="episodes per task")
     p.add_argument("--batch", type=int, default=8, help="environments simulated at once")
@@ -99,6 +103,8 @@ def parse_args(argv=None) -> argparse.Namespace:
         p.error("--episodes and --batch must be >= 1")
     if not 0.0 <= args.ensemble < 1.0:
         p.error(f"--ensemble must be in [0, 1), got {args.ensemble}")
+    if args.blind and not args.expert:
+        p.error("--blind needs --expert (it selects a scripted expert's variant)")
     if args.expert and args.execution == "keyframes":
         p.error("--execution keyframes needs a checkpoint (the scripted experts act per step)")
     return args
@@ -119,7 +125,7 @@ def controller_for(args, task, env, batch: int,
     """The task's controller and its execution mode ('chunks' or 'keyframes'); ``bundle``: the
     policy (None with ``--expert``)."""
     if args.expert:
-        return rollout.expert_controller(env), "chunks"
+        return rollout.expert_controller(env, blind=args.blind == "tactile"), "chunks"
     from mla_jax.errors import ConfigError
     from mla_jax.training.checkpoints import CheckpointMismatchError
 
@@ -221,7 +227,8 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     enable_compile_cache()
     names = [t.strip() for t in args.tasks.split(",") if t.strip()]
-    out_dir = args.out or ((args.checkpoint / "eval") if args.checkpoint else pathlib.Path("eval_expert"))
+    out_dir = args.out or ((args.checkpoint / "eval") if args.checkpoint else pathlib.Path(
+        "eval_expert_blind" if args.blind else "eval_expert"))
     if args.predictions:
         from mla_jax.evaluation import predictions
 
@@ -237,7 +244,8 @@ def main(argv=None) -> int:
         results.append(result)
         speeds[name] = speed
     meta = {
-        "checkpoint": str(args.checkpoint) if args.checkpoint else "scripted expert",
+        "checkpoint": str(args.checkpoint) if args.checkpoint else (
+            "scripted expert, touch-blind" if args.blind else "scripted expert"),
         "episodes": args.episodes,
         "batch": args.batch,
         "seed": args.seed,

@@ -9,6 +9,9 @@
 #    demonstrations and the takeovers together, and evaluates it as every rung is evaluated.
 # Pass the ladder settings the checkpoint trained with (RUNG, BATCH, POINT_POS, ...): they are
 # read by scripts/ladder.sh. Extra arguments go to train.py.
+# PRIOR=a,b: earlier rounds' takeover datasets (their <root>/<name>/1.0.0 dirs) trained on along
+# with this round's (DAgger aggregates every round); each dataset, demonstrations included, is
+# drawn with equal weight.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 CKPT=${CKPT:?CKPT=a trained checkpoint: a run workdir or one of its checkpoints/<step> dirs}
@@ -22,11 +25,34 @@ takeovers="$OUT/data/mla_rig_${TASK}_takeover/1.0.0"
 if [ ! -f "$demos/dataset_info.json" ]; then
   echo "$demos: no demonstrations (the ones $CKPT trained on; DEMOS=their root)" >&2; exit 2
 fi
+IFS=',' read -ra rounds <<< "${PRIOR:-}"
+for d in "${rounds[@]}"; do
+  if [ ! -f "$d/dataset_info.json" ]; then echo "PRIOR: $d is not a TFDS dataset dir" >&2; exit 2; fi
+done
 if [ ! -f "$takeovers/dataset_info.json" ]; then
   # shellcheck disable=SC2086
   python -m mla_jax.sim.takeover --checkpoint "$CKPT" --task "$TASK" --episodes "$EPISODES" \
     --takeover $TAKEOVER --seed "${SEED:-2}" --out "$OUT/data" --statistics-out "$OUT/data/stats.json" --no-progress
 fi
+# Each earlier round is linked under a name of its own (the pipeline keys datasets by their
+# folder's name), with the checkpoint's statistics entry.
+prior=""
+for i in "${!rounds[@]}"; do
+  link="$OUT/data/prior/mla_rig_${TASK}_takeover_round$((i + 1))/1.0.0"
+  mkdir -p "$(dirname "$link")" && ln -sfn "$(realpath "${rounds[$i]}")" "$link"
+  prior="$prior,$link"
+done
+if [ -n "$prior" ]; then
+  python - "$OUT/data/stats.json" "$TASK" "${#rounds[@]}" <<'PY'
+import sys
+from mla_jax.data.normalization import load_stats, save_stats
+from mla_jax.sim.takeover import dataset_name
+path, task, n = sys.argv[1], sys.argv[2], int(sys.argv[3])
+stats = load_stats(path)
+stats.update({f"{dataset_name(task)}_round{i + 1}": stats[dataset_name(task)] for i in range(n)})
+save_stats(path, stats)
+PY
+fi
 DEMOS="$DEMOS" OUT="$OUT" TASK="$TASK" STEPS="${STEPS:-3000}" LR="${LR:-3e-4}" bash scripts/ladder.sh \
-  --config.init_from="$CKPT" --config.data.dataset_dirs="$demos,$takeovers" \
+  --config.init_from="$CKPT" --config.data.dataset_dirs="$demos$prior,$takeovers" \
   --config.data.statistics_file="$OUT/data/stats.json" "$@"

@@ -42,6 +42,17 @@ def test_evaluate_cli_report_recounts(tmp_path, capsys):
     assert gif.name in (tmp_path / "report.html").read_text()
 
 
+def test_blind_expert_flag_is_checked():
+    with pytest.raises(SystemExit):  # --blind selects an expert's variant
+        evaluate.parse_args(["--checkpoint", "x", "--blind", "tactile", "--tasks", TASK])
+    assert evaluate.parse_args(["--expert", "--blind", "tactile", "--tasks", "wipe_board_hidden"]).blind == "tactile"
+    from mla_jax.errors import UnknownNameError
+
+    with pytest.raises(UnknownNameError, match="no touch-blind expert for task 'press_stamp'; tasks with one: "
+                                               "press_stamp_hidden, wipe_board_hidden"):
+        make_expert(make_env(get_task(TASK)), blind=True)
+
+
 @pytest.fixture(scope="module")
 def env():
     return make_env(get_task(TASK))

@@ -15,7 +15,7 @@ import pytest
 from mla_jax.geometry import farthest_point_sample, gather_points
 from mla_jax.sim import camera
 from mla_jax.sim.env import make_env
-from mla_jax.sim.tasks import TASK_NAMES, get_task
+from mla_jax.sim.tasks import DEFAULT_TASKS, get_task
 
 MANIPULATED = {"press_stamp": "stamp", "lift_fragile": "fragile", "wipe_board": "eraser",
                "place_dish_rack": "plate", "bimanual_lift": "box"}
@@ -77,7 +77,7 @@ def object_coverage(env, keys, object_name):
     return out
 
 
-@pytest.mark.parametrize("name", TASK_NAMES)
+@pytest.mark.parametrize("name", DEFAULT_TASKS)  # a variant shares its base task's scene
 def test_manipulated_object_fills_image_and_cloud_at_reset(name):
     env = make_env(get_task(name))
     rows = object_coverage(env, jax.random.split(jax.random.PRNGKey(7), 8), MANIPULATED[name])

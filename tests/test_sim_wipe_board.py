@@ -1,5 +1,7 @@
 """wipe_board: initial conditions, the force-band clearing rule (synthetic and on MuJoCo physics),
 progress/success, and the scripted expert's 100-episode success rate (slow)."""
+import copy
+
 import mla_jax  # noqa: F401
 import jax
 import jax.numpy as jnp
@@ -12,7 +14,7 @@ from mla_jax.sim import env as env_lib
 from mla_jax.sim.experts.base import make_expert_rollout
 from mla_jax.sim.experts.wipe_board import make_expert
 from mla_jax.sim.scene import build_scene
-from mla_jax.sim.tasks import wipe_board
+from mla_jax.sim.tasks import get_task, wipe_board
 from mla_jax.sim.tasks.wipe_board import WipeBoard
 
 
@@ -146,12 +148,12 @@ def test_progress_and_success_follow_cells(rig):
     assert float(task.progress(done, None)) == pytest.approx(1.0) and bool(task.success(done, None))
 
 
-def _press_on_cell(task, model, scene, push):
+def _press_on_cell(task, model, scene, push, key=1):
     """MuJoCo C physics: the eraser standing on cell 1, pushed down on its handle with ``push``
     newtons for 1.5 s; -> (mjx.Data of the final state, felt compression in metres, how far the
     board's top sank in metres)."""
     data = mujoco.MjData(model)
-    data.qpos[:] = np.asarray(task.init(jax.random.PRNGKey(1), model, scene).qpos)
+    data.qpos[:] = np.asarray(task.init(jax.random.PRNGKey(key), model, scene).qpos)
     for a in scene.arms:  # hold the arm where it is
         data.ctrl[list(a.arm_actuator_ids)] = data.qpos[list(a.joint_qpos_adr[:7])]
     mujoco.mj_forward(model, data)
@@ -200,6 +202,89 @@ def test_felt_spring_sets_the_force_and_update_info_applies_the_band(rig):
     assert wipe_board.FORCE_HIGH < top_of_travel < wipe_board.SCRATCH_FORCE
 
 
+@pytest.fixture(scope="module")
+def hidden_rig():
+    task = WipeBoard(hidden_physics=True)
+    xml, scene = build_scene(task.num_arms, task.objects)
+    model = mujoco.MjModel.from_xml_string(xml)
+    task.bind(model, scene)
+    return task, model, scene
+
+
+def test_hidden_variant_keeps_the_scene_and_draws_a_felt_stiffness_per_key(rig, hidden_rig):
+    task, model, scene = rig
+    hidden, hmodel, hscene = hidden_rig
+    assert get_task("wipe_board_hidden").name == hidden.name == "wipe_board_hidden"
+    assert hidden.instruction == task.instruction and hidden.force_band == wipe_board.HIDDEN_FORCE_BAND
+    ks = []
+    for key in range(64):
+        a = task.init(jax.random.PRNGKey(key), model, scene)
+        b = hidden.init(jax.random.PRNGKey(key), hmodel, hscene)
+        np.testing.assert_array_equal(np.asarray(a.qpos), np.asarray(b.qpos))  # the same scene per key
+        ks.append(float(b.info["felt_stiffness"]))
+    lo, hi = wipe_board.HIDDEN_FELT_STIFFNESS
+    logs = np.log(ks)
+    assert lo <= min(ks) and max(ks) <= hi
+    # log-uniform: the log's spread is that of a uniform over [log lo, log hi] (std = width / sqrt(12))
+    assert np.std(logs) == pytest.approx(np.log(hi / lo) / np.sqrt(12), rel=0.2)
+    assert float(hidden.init(jax.random.PRNGKey(3), hmodel, hscene).info["felt_stiffness"]) == ks[3]
+    assert task.physics(model, a.info) == {}  # the nominal task's model is the scene's
+
+
+def test_hidden_felt_spring_follows_the_episodes_stiffness(hidden_rig):
+    """C physics on the episode's model (``task.physics`` fields): a 3 N push compresses the felt to
+    preload + k c (+ its weight) with each episode's own k, steadily (a stiff felt at the nominal
+    spring dynamics bounced the free eraser); the softest and stiffest keys of 64."""
+    task, model, scene = hidden_rig
+    ks = {key: float(task.init(jax.random.PRNGKey(key), model, scene).info["felt_stiffness"]) for key in range(64)}
+    soft, stiff = min(ks, key=ks.get), max(ks, key=ks.get)
+    assert ks[stiff] / ks[soft] > 6
+    felt_weight = 9.81 * model.body_mass[task.ids["felt_body"]]
+    compressions = {}
+    for key in (soft, stiff):
+        episode = copy.deepcopy(model)
+        for field, value in task.physics(model, task.init(jax.random.PRNGKey(key), model, scene).info).items():
+            getattr(episode, field)[...] = np.asarray(value)
+        data, compression, _ = _press_on_cell(task, episode, scene, 3.0, key=key)
+        info = task.update_info(_info(task, model, scene, key), data, jnp.zeros((1, 12)))
+        assert float(info["press_force"]) == pytest.approx(
+            wipe_board.FELT_PRELOAD + ks[key] * compression + felt_weight, rel=0.03), key
+        compressions[key] = compression
+    assert compressions[soft] / compressions[stiff] == pytest.approx(ks[stiff] / ks[soft], rel=0.05)
+
+
+def test_episode_models_carry_the_hidden_felt_in_mjx_and_in_c():
+    """``RigEnv.episode_model`` (MJX) and the C loop's ``episode_mj_model`` both give the episode
+    its own felt and leave the scene's model alone; the nominal task runs the scene's model."""
+    from mla_jax.evaluation.mujoco_loop import episode_mj_model
+
+    env = env_lib.make_env(get_task("wipe_board_hidden"))
+    ids = env.task.ids
+    info = env.task.init(jax.random.PRNGKey(4), env.mj_model, env.scene).info
+    k = float(info["felt_stiffness"])
+    mx, mc = env.episode_model(info), episode_mj_model(env, info)
+    for m in (mx, mc):
+        assert float(m.jnt_stiffness[ids["spring"].joint]) == pytest.approx(k)
+        assert float(m.qpos_spring[ids["spring_adr"]]) == pytest.approx(-wipe_board.FELT_PRELOAD / k)
+    np.testing.assert_allclose(np.asarray(mx.dof_armature), mc.dof_armature, rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(mx.dof_damping), mc.dof_damping, rtol=1e-6)
+    assert env.mj_model.jnt_stiffness[ids["spring"].joint] == wipe_board.FELT_STIFFNESS  # untouched
+    nominal = env_lib.make_env(WipeBoard())
+    info0 = nominal.task.init(jax.random.PRNGKey(4), nominal.mj_model, nominal.scene).info
+    assert episode_mj_model(nominal, info0) is nominal.mj_model and nominal.episode_model(info0) is nominal.mjx_model
+
+
+def test_hidden_variant_clears_only_inside_its_narrower_band(rig, hidden_rig):
+    task, hidden = rig[0], hidden_rig[0]
+    lo, hi = wipe_board.HIDDEN_FORCE_BAND
+    assert wipe_board.FORCE_LOW < lo < hi < wipe_board.FORCE_HIGH
+    n = wipe_board.CLEAR_STEPS
+    for force, nominal, narrow in ((lo - 0.2, n, 0), (0.5 * (lo + hi), n, n), (hi + 0.2, n, 0)):
+        for t, expected in ((task, nominal), (hidden, narrow)):
+            info = _wipe(t, _info(*rig), force, 1, n)
+            assert float(info["wipe_steps"][1]) == expected, (t.name, force)
+
+
 @pytest.mark.slow
 def test_expert_success_rate_over_100_episodes():
     env = env_lib.make_env(WipeBoard())
@@ -215,3 +300,51 @@ def test_expert_success_rate_over_100_episodes():
     print(f"wipe_board: expert success {rate:.2%} over {len(succ)} episodes; peak felt force {np.max(peak):.1f} N")
     assert rate >= 0.9
     assert np.max(peak) < wipe_board.SCRATCH_FORCE
+
+
+def _wilson_upper(successes: int, n: int, z: float = 1.96) -> float:
+    p = successes / n
+    return (p + z * z / (2 * n) + z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n))) / (1 + z * z / n)
+
+
+@pytest.mark.slow  # two expert-rollout compiles and 200 episodes: ~10 min on 2 cores
+def test_hidden_stiffness_needs_touch_the_blind_expert_fails_where_the_touch_expert_succeeds():
+    """wipe_board_hidden over reset keys 0..99: the touch expert (its force read from the pads'
+    shear) >= 90 %; the touch-blind one (the nominal felt's compression, exact poses) at least 30
+    points below; the pads' reading tracks the felt/board force while wiping."""
+    from mla_jax.sim.experts import make_expert as make_task_expert
+    from mla_jax.sim.experts import wipe_board as expert_mod
+
+    env = env_lib.make_env(get_task("wipe_board_hidden"))
+    keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(100))
+    rates, stiffness = {}, None
+    for blind in (False, True):
+        run = make_expert_rollout(env, make_task_expert(env, blind=blind), env.task.episode_length, observe=False,
+                                  render=False)
+        succ, force, est, wiping, ks = [], [], [], [], []
+        for start in range(0, 100, 25):
+            _, traj = run(keys[start:start + 25])
+            succ += list(np.asarray(traj.success[:, -1]))
+            ks += list(np.asarray(traj.info["felt_stiffness"][:, 0]))
+            tac = np.asarray(traj.tactile)
+            force.append(np.asarray(traj.info["press_force"]))
+            est.append(float(env.mj_model.body_subtreemass[env.scene.object_body_ids["eraser"]]) * 9.81
+                       - tac[:, :, 0, 4] - tac[:, :, 0, 10])
+            wiping.append(np.asarray(traj.phase) == 7)
+        rates[blind] = float(np.mean(succ))
+        stiffness = np.asarray(ks) if stiffness is None else stiffness
+        np.testing.assert_allclose(ks, stiffness)  # the same hidden felts for both
+        if not blind:
+            f, e, w = (np.concatenate(x) for x in (force, est, wiping))
+            assert np.median(np.abs(f[w] - e[w])) < 0.05 and np.percentile(np.abs(f[w] - e[w]), 95) < 0.3
+            lo, hi = wipe_board.HIDDEN_FORCE_BAND
+            assert lo + 0.5 < np.median(f[w]) < hi - 0.5
+        else:
+            blind_succ = np.asarray(succ)
+    print(f"wipe_board_hidden: touch expert {rates[False]:.0%}, touch-blind {rates[True]:.0%} over 100 keys "
+          f"(blind upper 95% bound {_wilson_upper(int(blind_succ.sum()), 100):.0%})")
+    assert rates[False] >= 0.9
+    assert rates[True] <= rates[False] - 0.3
+    # the blind expert fails at both ends of the range: too light on soft felts, too hard on stiff
+    k_nom = expert_mod.NOMINAL_STIFFNESS
+    assert not blind_succ[stiffness < 0.5 * k_nom].any() and not blind_succ[stiffness > 1.7 * k_nom].any()

@@ -29,6 +29,7 @@ contact layout), so trajectories agree closely but not bit for bit.
 """
 from __future__ import annotations
 
+import copy
 from typing import Optional, Union
 
 import jax
@@ -77,13 +78,27 @@ class _CSteppedEnv:
             mj_data.ctrl[grip] = finger_targets[i]
 
 
+def episode_mj_model(env: RigEnv, info: dict) -> mujoco.MjModel:
+    """The C model of one episode: ``env.mj_model``, or a copy carrying the task's hidden per-episode
+    physics (the same fields ``RigEnv.episode_model`` replaces in MJX)."""
+    physics = getattr(env.task, "physics", None)
+    fields = physics(env.mjx_model, info) if physics is not None else {}
+    if not fields:
+        return env.mj_model
+    m = copy.deepcopy(env.mj_model)
+    for field, value in fields.items():
+        getattr(m, field)[...] = np.asarray(value, dtype=getattr(m, field).dtype)
+    return m
+
+
 def run_mujoco_episode(stepper: _CSteppedEnv, controller: Controller, key: jax.Array, env_key: jax.Array,
                        num_steps: int) -> tuple:
     """One episode with C physics. -> (success bool, progress float, length int, final SimState,
     final ``MjData``); length counts control steps until the first success (num_steps if none).
     ``env_key`` is this environment's policy key; call c gets ``rollout.call_keys(env_key[None], c)``."""
-    env, m = stepper.env, stepper.mj_model
+    env = stepper.env
     state = stepper.reset(key)
+    m = episode_mj_model(env, state.info)
     mj_data = mjx.get_data(m, state.data)
     # get_data copies the state, not a consistent constraint set: let C rebuild contacts and
     # constraints at the same instant, as the rig's reset ends in mjx.forward

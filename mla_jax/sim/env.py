@@ -151,6 +151,7 @@ class RigEnv:
         qvel = jnp.asarray(init.qvel, jnp.float32)
         if qvel.shape != (self.mj_model.nv,):
             raise ValueError(f"task {self.task.name!r}: TaskInit.qvel has shape {qvel.shape}, model nv={self.mj_model.nv}")
+        m = self.episode_model(init.info)
         d = mjx.make_data(m).replace(qpos=qpos, qvel=qvel)
         arm_q = jnp.stack([qpos[jnp.array(a.joint_qpos_adr[:ARM_JOINTS])] for a in scene.arms])
         fingers = jnp.stack([qpos[a.joint_qpos_adr[ARM_JOINTS]] for a in scene.arms])
@@ -162,12 +163,21 @@ class RigEnv:
             tactile=self._tactile(force), pad_force=force,
         )
 
+    def episode_model(self, info: dict) -> mjx.Model:
+        """The MJX model one episode runs: the scene's, with the task's hidden physical parameters
+        applied. A task with per-episode physics samples them in ``init`` into its ``info`` and
+        defines ``physics(model, info) -> {field: array}``, the ``mjx.Model`` fields to replace
+        (e.g. ``body_mass``); under ``vmap`` each environment then steps its own model."""
+        physics = getattr(self.task, "physics", None)
+        fields = physics(self.mjx_model, info) if physics is not None else {}
+        return self.mjx_model.replace(**fields) if fields else self.mjx_model
+
     def _tactile(self, force: jax.Array) -> jax.Array:
         return tactile_lib.features_from_forces(force).reshape(self.scene.num_arms, TACTILE_DIM_PER_ARM)
 
     def step(self, state: SimState, action: jax.Array) -> SimState:
         """One control step. action: f32[A*7] (see ``mla_jax.sim.control``)."""
-        m, scene = self.mjx_model, self.scene
+        m, scene = self.episode_model(state.info), self.scene
         action = jnp.asarray(action, jnp.float32)
         arm_t, finger_t = control.ik_targets(m, state.data, scene.arms, action)
         d = control.apply_targets(state.data, scene.arms, arm_t, finger_t)
@@ -191,7 +201,7 @@ class RigEnv:
         window_forces: f32[W-1, 2A, 3] pad-frame forces after the last W-1 substeps
         (W = ``tactile_window``); the forces at ``data`` complete the window.
         """
-        last = tactile_lib.pad_frame_forces(self.mjx_model, data, *self._pads)[None]
+        last = tactile_lib.pad_frame_forces(self.episode_model(prev.info), data, *self._pads)[None]
         force = jnp.mean(jnp.concatenate([window_forces, last]), 0)
         tac = self._tactile(force)
         info = self.task.update_info(prev.info, data, tac)

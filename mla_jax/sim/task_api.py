@@ -44,7 +44,9 @@ class Task(Protocol):
 
     Optional attributes read with defaults: ``camera: CameraSpec`` (main camera, default
     ``CameraSpec()``), ``wrist_camera: bool`` (False), ``extra_xml: str`` (""; sensors,
-    equalities or contact excludes added to the model).
+    equalities or contact excludes added to the model), ``physics(model, info) -> dict`` (none:
+    every episode steps the scene's model; see ``RigEnv.episode_model``: hidden per-episode
+    physical parameters, sampled in ``init`` into ``info`` and kept there by ``update_info``).
     """
 
     name: str

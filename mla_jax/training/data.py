@@ -85,15 +85,15 @@ class BatchSource:
 
 def demo_dirs(config) -> list[tuple[str, pathlib.Path]]:
     """``(task, TFDS version dir)`` of the rig's default demonstrations: ``config.data.demo_tasks``
-    (default every rig task with ``config.model.num_arms`` arms) under ``config.data.demos_dir``,
+    (default every base rig task, ``sim.tasks.DEFAULT_TASKS``, with ``config.model.num_arms`` arms) under ``config.data.demos_dir``,
     whether or not they exist yet."""
     from mla_jax.sim import rlds_writer
-    from mla_jax.sim.tasks import TASK_NAMES, get_task
+    from mla_jax.sim.tasks import DEFAULT_TASKS, TASK_NAMES, get_task
 
     root = pathlib.Path(config.data.demos_dir).expanduser()
     arms = int(config.model.num_arms)
     tasks = [t for t in config.data.demo_tasks.split(",") if t] or [
-        t for t in TASK_NAMES if get_task(t).num_arms == arms]
+        t for t in DEFAULT_TASKS if get_task(t).num_arms == arms]
     unknown = [t for t in tasks if t not in TASK_NAMES]
     if unknown:
         raise ValueError(f"config.data.demo_tasks: unknown rig tasks {unknown}; choose from {TASK_NAMES}")
@@ -127,7 +127,7 @@ def rig_instructions() -> list[str]:
     """The rig tasks' instructions (what the ``rig_words`` tokenizer is trained on)."""
     from mla_jax.sim.tasks import TASK_NAMES, get_task
 
-    return [get_task(t).instruction for t in TASK_NAMES]
+    return list(dict.fromkeys(get_task(t).instruction for t in TASK_NAMES))
 
 
 def text_tokenizer(config, model: MLAConfig):

@@ -30,16 +30,29 @@ from mla_jax.sim.experts.base import (  # noqa: F401  (the package's public API)
 # task name -> module defining make_expert(env)
 EXPERT_MODULES = {
     "press_stamp": "mla_jax.sim.experts.press_stamp",
+    "press_stamp_hidden": "mla_jax.sim.experts.press_stamp",
     "lift_fragile": "mla_jax.sim.experts.lift_fragile",
     "wipe_board": "mla_jax.sim.experts.wipe_board",
+    "wipe_board_hidden": "mla_jax.sim.experts.wipe_board",
     "place_dish_rack": "mla_jax.sim.experts.place_dish_rack",
     "bimanual_lift": "mla_jax.sim.experts.bimanual_lift",
 }
 
 
-def make_expert(env) -> Expert:
-    """The scripted expert of ``env``'s task (looked up by the task's name)."""
+# tasks whose success rests on hidden physics that touch reveals, with a touch-blind expert
+BLIND_EXPERTS = ("press_stamp_hidden", "wipe_board_hidden")
+
+
+def make_expert(env, *, blind: bool = False) -> Expert:
+    """The scripted expert of ``env``'s task (looked up by the task's name). ``blind``: its
+    touch-blind variant (its force-triggered decisions replaced by the nominal episode's), which
+    measures how much the task needs touch; the tasks in ``BLIND_EXPERTS`` have one."""
     name = env.task.name
     if name not in EXPERT_MODULES:
         raise UnknownNameError(f"no scripted expert for task {name!r}; experts exist for {sorted(EXPERT_MODULES)}")
-    return importlib.import_module(EXPERT_MODULES[name]).make_expert(env)
+    module = importlib.import_module(EXPERT_MODULES[name])
+    if not blind:
+        return module.make_expert(env)
+    if name not in BLIND_EXPERTS:
+        raise UnknownNameError(f"no touch-blind expert for task {name!r}; tasks with one: {', '.join(BLIND_EXPERTS)}")
+    return module.make_expert(env, blind=True)

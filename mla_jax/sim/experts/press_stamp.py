@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import jax.numpy as jnp
+import numpy as np
 
 from mla_jax.sim.env import RigEnv, SimState
 from mla_jax.sim.experts.base import (Expert, ExpertState, advance, initial_expert_state, move_action, pinched, select,
@@ -12,15 +13,46 @@ from mla_jax.sim.tasks._common import body_yaw
 CARRY_Z = 0.17  # tcp height while carrying (metres)
 HELD_HEIGHT = 0.01  # the stamp's origin this far above the table (metres): it is off the table
 
+# press_stamp_hidden: the spring's stiffness is one of 8x (``HIDDEN_SPRING_STIFFNESS``). The touch
+# expert presses in steps that shrink as the force read from its pads nears PRESS_TARGET, with
+# the gain set for the geometric-mean spring at a fraction that cannot overshoot the smudge
+# limit on the stiffest, and stops once the reading passes the threshold by PRESS_MARGIN.
+NOMINAL_STIFFNESS = float(np.sqrt(task_mod.HIDDEN_SPRING_STIFFNESS[0] * task_mod.HIDDEN_SPRING_STIFFNESS[1]))
+PRESS_TARGET = 0.5 * sum(task_mod.HIDDEN_PRESS_BAND)  # newtons
+PRESS_GAIN = 0.4 / NOMINAL_STIFFNESS  # metres of hand travel per newton short of the target
+PRESS_MARGIN = 0.7  # newtons over the threshold the pads' reading must show
+# metres per control step once the face touches: at least MIN_PRESS_STEP, so the press outruns
+# the handle's creep in the grip (a 0.5 mm step stalled on a stiff spring as the handle slid)
+MIN_PRESS_STEP, MAX_PRESS_STEP = 0.001, 0.002
+FACE_WEIGHT = 0.04 * 9.81  # newtons the face adds to its spring's force on the paper
+# The touch-blind expert presses the face to the compression that gives PRESS_TARGET on the
+# nominal spring (from the exact poses of the paper and the stamp) and lifts once it is there
+# (within BLIND_REACHED, at least BLIND_HOLD steps into the press) or after BLIND_TIMEOUT steps
+# (a stiff spring holds the hand off its target); its height rule settles
+# short under load, by ~1.1 mm (5.2-5.5 mm held for 6.5 mm asked), which BLIND_SAG adds
+BLIND_SAG = 0.0012
+BLIND_COMPRESSION = (PRESS_TARGET - task_mod.SPRING_PRELOAD - FACE_WEIGHT) / NOMINAL_STIFFNESS + BLIND_SAG
+BLIND_REACHED = 0.0015
+BLIND_HOLD = 3
+BLIND_TIMEOUT = 15
 
-def make_expert(env: RigEnv) -> Expert:
+
+def make_expert(env: RigEnv, *, blind: bool = False) -> Expert:
     """Grasp the stamp's handle from above, carry it over the paper, lower it, press with a
-    ramped downward command until the task's press event fires, lift it off."""
+    ramped downward command until the task's press event fires, lift it off.
+
+    On ``press_stamp_hidden`` the press is read from the pads (the stamp's weight less their
+    shear along the fingertips) and stepped as above; ``blind`` (that task only): the touch-blind
+    variant, which presses to ``BLIND_COMPRESSION`` whatever the force."""
+    hidden = bool(getattr(env.task, "hidden_physics", False))
+    if blind and not hidden:
+        raise ValueError(f"{env.task.name}: the touch-blind expert needs the hidden spring (press_stamp_hidden)")
     names = ("above", "descend", "close", "lift", "transfer", "lower", "press", "lift_off", "done")
     arm = env.scene.arms[0]
     stamp_id = env.scene.object_body_ids["stamp"]
     paper_id = env.scene.object_body_ids["paper"]
     open_, closed = 1.0, 0.0
+    stamp_weight = float(env.mj_model.body_subtreemass[stamp_id]) * 9.81
 
     def act(es: ExpertState, sim: SimState):
         d = sim.data
@@ -33,7 +65,19 @@ def make_expert(env: RigEnv) -> Expert:
         offset = pos - stamp  # stamp's place in the hand, once held
         over_paper = jnp.array([paper[0] + offset[0], paper[1] + offset[1], CARRY_Z])
         lower_z = pos[2] - (stamp[2] - paper_top - 0.01)
-        ramp = 0.002 + 0.0005 * es.timer.astype(jnp.float32)
+        if blind:  # the face at the nominal compression: the stamp's origin under the paper's top
+            depth_error = paper_top - BLIND_COMPRESSION - stamp[2]
+            press_z = pos[2] + jnp.clip(depth_error, -MAX_PRESS_STEP, MAX_PRESS_STEP)
+            pressed = ((jnp.abs(depth_error) < BLIND_REACHED) & (es.timer >= BLIND_HOLD)) | (es.timer >= BLIND_TIMEOUT)
+        elif hidden:
+            force = stamp_weight - sim.tactile[0, 4] - sim.tactile[0, 10]  # what the pads feel of the press
+            step = jnp.where(force < 0.5, MAX_PRESS_STEP,  # no more before contact: 2 mm on the stiffest spring is 5.4 N
+                             jnp.clip(PRESS_GAIN * (PRESS_TARGET - force), MIN_PRESS_STEP, MAX_PRESS_STEP))
+            press_z = pos[2] - step
+            pressed = force >= task_mod.HIDDEN_PRESS_BAND[0] + PRESS_MARGIN
+        else:
+            press_z = pos[2] - (0.002 + 0.0005 * es.timer.astype(jnp.float32))  # a ramp until the press event
+            pressed = sim.info["pressed"]
         hold = pos
         targets = jnp.stack(
             [
@@ -43,7 +87,7 @@ def make_expert(env: RigEnv) -> Expert:
                 jnp.array([pos[0], pos[1], CARRY_Z]),
                 over_paper,
                 jnp.array([over_paper[0], over_paper[1], lower_z]),
-                jnp.array([over_paper[0], over_paper[1], pos[2] - ramp]),
+                jnp.array([over_paper[0], over_paper[1], press_z]),
                 jnp.array([pos[0], pos[1], CARRY_Z]),
                 hold,
             ]
@@ -63,7 +107,7 @@ def make_expert(env: RigEnv) -> Expert:
                 jnp.abs(pos[2] - CARRY_Z) < 0.01,
                 err < 0.006,
                 err < 0.004,
-                sim.info["pressed"] | (es.timer >= 40),
+                pressed | (es.timer >= 40),
                 jnp.abs(pos[2] - CARRY_Z) < 0.01,
                 jnp.zeros((), bool),
             ]

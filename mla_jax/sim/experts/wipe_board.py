@@ -3,6 +3,7 @@ rule, wipe along the row (back and forth until every cell is clear), lift it off
 from __future__ import annotations
 
 import jax.numpy as jnp
+import numpy as np
 
 from mla_jax.sim.env import RigEnv, SimState
 from mla_jax.sim.experts.base import Expert, ExpertState, advance, move_action, select, tcp, wrap_angle, wrap_half
@@ -18,13 +19,42 @@ PASS_END = task_mod.CELL_CENTRES[-1] + task_mod.CELL_HALF + 0.01  # board-frame 
 WIPE_SPEED = 0.008  # metres per control step along the row
 PRESS_STEP = 0.003  # metres per control step while pressing (about 1.8 N of felt spring)
 
+# wipe_board_hidden: the felt's stiffness is one of 8x (``HIDDEN_FELT_STIFFNESS``), so the force
+# rule's gain is set for the geometric-mean felt (``NOMINAL_STIFFNESS``) at a fraction that keeps
+# the loop stable on the stiffest (gain x stiffness 1.13 there, 0.14 on the softest).
+NOMINAL_STIFFNESS = float(np.sqrt(task_mod.HIDDEN_FELT_STIFFNESS[0] * task_mod.HIDDEN_FELT_STIFFNESS[1]))
+HIDDEN_GAIN = 0.4 / NOMINAL_STIFFNESS
+HIDDEN_WIPE_FORCE = 0.5 * sum(task_mod.HIDDEN_FORCE_BAND)  # newtons the expert holds while wiping
+# The rule's target: at this gain the hand's give under load leaves the force ~1.3 N under it
+# (3.75-4.04 N for a target of 5.3 N over 16 keys of 330-2250 N/m)
+HIDDEN_TARGET = HIDDEN_WIPE_FORCE + 1.3
+FELT_WEIGHT = task_mod.FELT_MASS * 9.81  # newtons the felt adds to its spring's force on the board
+# The touch-blind expert presses the felt to the compression that gives HIDDEN_WIPE_FORCE on the
+# nominal felt and holds that height (from the exact poses of the board and the eraser); its
+# height rule, too, settles short under load, by ~0.8 mm (3.3-3.5 mm held for 4.25 mm asked,
+# over 16 keys), which the aim includes
+BLIND_SAG = 0.0008
+BLIND_COMPRESSION = (HIDDEN_WIPE_FORCE - task_mod.FELT_PRELOAD - FELT_WEIGHT) / NOMINAL_STIFFNESS + BLIND_SAG
 
-def make_expert(env: RigEnv) -> Expert:
+
+def make_expert(env: RigEnv, *, blind: bool = False) -> Expert:
     """Grasp the eraser's handle from above, carry it to the start of the row with the felt's
     long axis along the row, lower it to just above the board, press down in small steps until
     the felt force is inside the band, then wipe along the row at constant speed while a proportional
-    force rule (privileged felt/board force from ``info``) moves the hand up or down to hold
-    the middle of the band; turn at each end of the row until every cell is cleared; lift."""
+    force rule (privileged felt/board force from ``info``; on ``wipe_board_hidden`` the pads' shear) moves the hand up or down to hold
+    the middle of the band; turn at each end of the row until every cell is cleared; lift.
+
+    On ``wipe_board_hidden`` the press steps and the rule's gain are set for the range of felt
+    stiffnesses (``HIDDEN_GAIN``). ``blind`` (that task only): the touch-blind variant, whose
+    force decisions are replaced by the nominal felt's: it presses to ``BLIND_COMPRESSION`` and
+    holds that height while wiping, whatever the force."""
+    hidden = bool(getattr(env.task, "hidden_physics", False))
+    if blind and not hidden:
+        raise ValueError(f"{env.task.name}: the touch-blind expert needs the hidden-stiffness felt (wipe_board_hidden)")
+    low = env.task.force_band[0]
+    # newtons: the eraser hangs from the pads by its weight; pressing takes that off them
+    eraser_weight = float(env.mj_model.body_subtreemass[env.scene.object_body_ids["eraser"]]) * 9.81
+    force_target, gain = (HIDDEN_TARGET, HIDDEN_GAIN) if hidden else (FORCE_TARGET, FORCE_GAIN)
     names = ("above", "descend", "close", "lift", "transfer", "lower", "press", "wipe", "lift_off", "done")
     task = env.task
     arm = env.scene.arms[0]
@@ -41,7 +71,10 @@ def make_expert(env: RigEnv) -> Expert:
         felt_z = d.xpos[task.ids["felt_body"], 2]
         centre, board_yaw = task.board_frame(d)
         axis = jnp.stack([jnp.cos(board_yaw), jnp.sin(board_yaw)])
-        force = sim.info["press_force"]
+        # hidden: the press force as touch reads it, the eraser's weight less the pads' shear
+        # along the fingertips (what they carry of the felt's push; the felt/board contact is
+        # frictionless); within 0.02 N of the felt/board force while wiping
+        force = (eraser_weight - sim.tactile[0, 4] - sim.tactile[0, 10]) if hidden else sim.info["press_force"]
         cleared = jnp.all(sim.info["cleared"])
         # Pass direction along the row (+1 / -1), kept in memory[1]; the first pass runs +u.
         direction = jnp.where(es.memory[1] == 0.0, 1.0, es.memory[1])
@@ -53,8 +86,18 @@ def make_expert(env: RigEnv) -> Expert:
         start_xy = centre - axis * PASS_END + offset
         end_xy = centre + direction * axis * PASS_END + offset
         lower_z = pos[2] - (felt_z - task.board_top(d) - 0.008)  # felt 8 mm above the board
-        # Force rule: too much force -> raise the hand, too little -> lower it.
-        dz = jnp.clip(FORCE_GAIN * (force - FORCE_TARGET), -0.004, 0.004)
+        if blind:  # hold the felt at the nominal compression: the eraser's origin under the board's top
+            depth_error = task.board_top(d) - BLIND_COMPRESSION - eraser[2]
+            dz = jnp.clip(depth_error, -0.004, 0.004)
+            press_dz = jnp.clip(depth_error, -PRESS_STEP, PRESS_STEP)
+            pressed = jnp.abs(depth_error) < 0.0005
+        else:
+            # Force rule: too much force -> raise the hand, too little -> lower it.
+            dz = jnp.clip(gain * (force - force_target), -0.004, 0.004)
+            # hidden: steps that shrink as the force nears its target (a stiff felt gains 7 N in 3 mm)
+            press_dz = (jnp.where(force < 0.5, -PRESS_STEP, -jnp.clip(gain * (force_target - force), 0.0005, PRESS_STEP))
+                        if hidden else -PRESS_STEP)
+            pressed = force >= low + 0.5
         wipe_dxy = end_xy - pos[:2]
         wipe_dxy = wipe_dxy * jnp.minimum(1.0, WIPE_SPEED / jnp.maximum(jnp.linalg.norm(wipe_dxy), 1e-9))
         hold = pos
@@ -66,7 +109,7 @@ def make_expert(env: RigEnv) -> Expert:
                 jnp.array([pos[0], pos[1], CARRY_Z]),
                 jnp.array([start_xy[0], start_xy[1], CARRY_Z]),
                 jnp.array([start_xy[0], start_xy[1], lower_z]),
-                jnp.array([start_xy[0], start_xy[1], pos[2] - PRESS_STEP]),
+                jnp.array([start_xy[0], start_xy[1], pos[2] + press_dz]),
                 jnp.array([pos[0] + wipe_dxy[0], pos[1] + wipe_dxy[1], pos[2] + dz]),
                 jnp.array([pos[0], pos[1], CARRY_Z]),
                 hold,
@@ -89,7 +132,7 @@ def make_expert(env: RigEnv) -> Expert:
                 jnp.abs(pos[2] - CARRY_Z) < 0.01,
                 (err < 0.006) & yaw_ok,
                 err < 0.004,
-                (force >= task_mod.FORCE_LOW + 0.5) | (es.timer >= 30),
+                pressed | (es.timer >= 30),
                 cleared,
                 jnp.abs(pos[2] - CARRY_Z) < 0.01,
                 jnp.zeros((), bool),

@@ -6,9 +6,13 @@ as the stamp's press or the fragile box's break), a success predicate and a prog
 in [0, 1]. Its scripted expert is ``mla_jax.sim.experts.make_expert(env)``.
 
 * ``press_stamp``: pick a stamp, press it on paper past a contact-force threshold, lift it.
+* ``press_stamp_hidden``: the same with a self-inking stamp whose hidden spring (500-4000 N/m)
+  sets how deep a press of 8 N goes, and a smudge limit of 16 N.
 * ``lift_fragile``: lift a box that breaks if either pad's normal force exceeds a limit.
 * ``wipe_board``: pick a sprung eraser and wipe a row of marked cells; a cell clears only while
   the felt slides over it with a contact force inside [3, 8] N.
+* ``wipe_board_hidden``: the same with a hidden per-episode felt stiffness (300-2400 N/m) and
+  a narrower band, [3.5, 6.5] N: the press must follow the force the pads feel, not a height.
 * ``place_dish_rack``: pinch a plate's rim, roll it upright, insert it in a rack slot until it
   touches the bottom, release it standing.
 * ``bimanual_lift`` (two arms): lift a long 1.5 kg box by its end handles and keep it level
@@ -31,17 +35,22 @@ from mla_jax.errors import UnknownNameError
 
 _TASKS = {
     "press_stamp": ("mla_jax.sim.tasks.press_stamp", "PressStamp"),
+    "press_stamp_hidden": ("mla_jax.sim.tasks.press_stamp", "PressStamp", {"hidden_physics": True}),
     "lift_fragile": ("mla_jax.sim.tasks.lift_fragile", "LiftFragile"),
     "wipe_board": ("mla_jax.sim.tasks.wipe_board", "WipeBoard"),
+    "wipe_board_hidden": ("mla_jax.sim.tasks.wipe_board", "WipeBoard", {"hidden_physics": True}),
     "place_dish_rack": ("mla_jax.sim.tasks.place_dish_rack", "PlaceDishRack"),
     "bimanual_lift": ("mla_jax.sim.tasks.bimanual_lift", "BimanualLift"),
 }
 TASK_NAMES = tuple(_TASKS)
+# The base tasks, one per scene (a variant such as wipe_board_hidden shares its base's scene and
+# look): the rig's default demonstration set and what the per-scene checks cover.
+DEFAULT_TASKS = tuple(name for name, entry in _TASKS.items() if len(entry) == 2)
 
 
 def get_task(name: str, **kwargs):
     """A fresh instance of task ``name`` (keyword arguments go to its constructor)."""
     if name not in _TASKS:
         raise UnknownNameError(f"unknown task {name!r}; valid names: {', '.join(TASK_NAMES)}")
-    module, cls = _TASKS[name]
-    return getattr(importlib.import_module(module), cls)(**kwargs)
+    module, cls, *preset = _TASKS[name]
+    return getattr(importlib.import_module(module), cls)(**{**(preset[0] if preset else {}), **kwargs})

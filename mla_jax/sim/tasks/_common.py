@@ -1,6 +1,7 @@
 """Pure-JAX helpers the rig's tasks share: contact forces between geom sets, object poses, sampling."""
 from __future__ import annotations
 
+import dataclasses
 from typing import Sequence
 
 import jax
@@ -72,3 +73,52 @@ def uniform(key: jax.Array, low: Sequence[float], high: Sequence[float]) -> jax.
 def place_free_body(qpos: jax.Array, adr: int, pos: jax.Array, yaw: jax.Array) -> jax.Array:
     """Writes a free body's position and heading into ``qpos`` (at qpos address ``adr``). -> f32[nq]"""
     return qpos.at[adr : adr + 3].set(pos).at[adr + 3 : adr + 7].set(yaw_quat(yaw))
+
+
+@dataclasses.dataclass(frozen=True)
+class SpringJoint:
+    """A preloaded slide-joint spring between a child body and the rest of its object, as
+    compiled: its ids and nominal constants (plain numbers, read once by a task's ``lookup``)."""
+
+    joint: int
+    qpos_adr: int
+    dof: int
+    stiffness: float  # N/m as compiled (the nominal spring)
+    damping: float  # N s/m
+    armature: float  # kg
+    reduced_mass: float  # kg: the child against the rest of the object, the spring's vibrating mass
+
+    @classmethod
+    def of(cls, model: mujoco.MjModel, joint_name: str, object_body: int) -> "SpringJoint":
+        j = model.joint(joint_name).id
+        dof, child = int(model.jnt_dofadr[j]), int(model.jnt_bodyid[j])
+        m_child = float(model.body_subtreemass[child])
+        m_rest = float(model.body_subtreemass[object_body]) - m_child
+        return cls(joint=int(j), qpos_adr=int(model.jnt_qposadr[j]), dof=dof,
+                   stiffness=float(model.jnt_stiffness[j]), damping=float(model.dof_damping[dof]),
+                   armature=float(model.dof_armature[dof]), reduced_mass=m_child * m_rest / (m_child + m_rest))
+
+    def fields(self, model, stiffness: jax.Array, preload: float) -> dict:
+        """The ``mjx.Model`` (or ``MjModel``) fields that give the spring ``stiffness`` (N/m, f32[])
+        with the same ``preload`` (N at rest): ``jnt_stiffness`` and the rest position
+        ``qpos_spring``, and, for springs stiffer than the nominal, the dof's ``dof_armature``
+        grown so that the natural frequency stays the nominal spring's (an 8x stiffer spring at
+        the nominal armature rings at ~340 rad/s, which the rig's 5 ms step does not integrate:
+        a free object pushed down on it bounces), with ``dof_damping`` keeping the damping ratio.
+        Both are dynamic only: the force at a compression c stays preload + stiffness c."""
+        ratio = stiffness / self.stiffness
+        nominal = self.reduced_mass + self.armature
+        inertia = nominal * jnp.maximum(ratio, 1.0)  # the spring mode's effective mass
+        return {
+            "jnt_stiffness": jnp.asarray(model.jnt_stiffness).at[self.joint].set(stiffness),
+            "qpos_spring": jnp.asarray(model.qpos_spring).at[self.qpos_adr].set(-preload / stiffness),
+            "dof_armature": jnp.asarray(model.dof_armature).at[self.dof].set(inertia - self.reduced_mass),
+            "dof_damping": jnp.asarray(model.dof_damping).at[self.dof].set(
+                self.damping * jnp.sqrt(ratio * inertia / nominal)),
+        }
+
+
+def log_uniform(key: jax.Array, low: float, high: float) -> jax.Array:
+    """One draw, log-uniform on [low, high]. -> f32[]"""
+    lo, hi = jnp.log(jnp.asarray((low, high), jnp.float32))
+    return jnp.exp(jax.random.uniform(key, (), minval=lo, maxval=hi))

@@ -9,13 +9,30 @@ Events (``info``): ``press_force`` is the current stamp-face/paper normal force 
 ``pressed`` latches once it passes ``PRESS_THRESHOLD``; ``lifted`` latches once the stamp is
 carried ``LIFT_HEIGHT`` above the table; ``done`` latches once the stamp is ``LIFT_HEIGHT``
 above the paper after a press. Success = ``done`` (the press event is required).
+
+``PressStamp(hidden_physics=True)`` (the task ``press_stamp_hidden``) makes it a self-inking
+stamp: its face (body ``stamp_face_body``) rides on a preloaded spring inside the handle (slide
+joint ``stamp_spring``, ``SPRING_PRELOAD`` at rest, ``SPRING_TRAVEL`` of compression before it
+bottoms out on a stiff stop) whose stiffness each episode draws log-uniformly from
+``HIDDEN_SPRING_STIFFNESS`` (250 to 2000 N/m, 8x; its own stream of the reset key, so the poses
+and the look per key are ``press_stamp``'s). The press must pass ``HIDDEN_PRESS_BAND[0]`` (4 N)
+and stay under ``HIDDEN_PRESS_BAND[1]`` (8 N): above it the print smudges (``smudged``
+latches, the episode fails). The threshold is 1.3 mm of compression on the stiffest spring and
+10 mm on the softest, the smudge limit 3.3 mm and past the stop: a press to any one depth lands
+inside the band on a stiffness range of 2.5x at best, under half of the range in log terms. The
+spring is inside the stamp (no camera sees it); the pads' shear carries the press force. The
+band is half the nominal task's threshold because the handle is held by friction, which the
+rig's soft contacts let creep under a sustained load (~5 mm/s at 7 N): a slow, force-following
+press at 8-16 N slid the handle up the grip until the knob met the palm, whose contact the pads
+do not feel. ``info`` holds the episode's ``spring_stiffness``; ``physics`` gives the MJX model
+fields that make the spring that stiff (``RigEnv.episode_model``).
 """
 from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
 
-from mla_jax.sim.scene import CameraSpec, GeomSpec, ObjectSpec
+from mla_jax.sim.scene import OBJECT_CONTACT_ATTRS, CameraSpec, GeomSpec, ObjectSpec
 from mla_jax.sim.task_api import BoundTask, TaskInit
 from mla_jax.sim.tasks import _common
 
@@ -31,6 +48,18 @@ PAPER_X = (0.42, 0.56)
 SIDE_Y = (0.06, 0.15)  # |y| of either object
 MAX_YAW = 0.4
 
+# press_stamp_hidden (see the module docstring)
+HIDDEN_SPRING_STIFFNESS = (250.0, 2000.0)  # N/m, log-uniform per episode
+HIDDEN_PRESS_BAND = (4.0, 8.0)  # newtons: the press threshold and the smudge limit
+SPRING_PRELOAD = 1.0  # N at rest (the spring holds the face against its lower stop)
+SPRING_TRAVEL = 0.016  # metres of compression before the face bottoms out (less than its thickness)
+# The compiled spring (every episode sets its own stiffness, growing the dof's inertia above this
+# one so that the natural frequency stays this one's, ~170 rad/s, which the rig's 5 ms step
+# integrates: _common.SpringJoint), and its damping
+SPRING_COMPILED_STIFFNESS = 600.0  # N/m
+SPRING_DAMPING = 6.0  # N s/m
+HIDDEN_STREAM = 1  # jax.random.fold_in(key, HIDDEN_STREAM) draws the stiffness
+
 
 # Main camera (see ``mla_jax.sim.tasks``): elevation 45 deg, azimuth 60 deg, 1.3 m from a point 0.1 m
 # over the table, fitted so the objects and the low gripper fill the 64 x 64 image.
@@ -43,12 +72,24 @@ class PressStamp(BoundTask):
     instruction = "press the stamp onto the paper"
     episode_length = 110
     camera = CAMERA
+    press_threshold = PRESS_THRESHOLD
 
-    def __init__(self):
+    def __init__(self, hidden_physics: bool = False):
+        self.hidden_physics = hidden_physics
+        if hidden_physics:
+            self.name = "press_stamp_hidden"
+            self.press_threshold, self.smudge_force = HIDDEN_PRESS_BAND
+            self.episode_length = 130  # a soft spring takes more press steps
+            self.objects = _sprung_fragment(self._object_specs())
+        else:
+            self.objects = self._object_specs()
+
+    @staticmethod
+    def _object_specs():
         base_z = STAMP_BASE_HALF[2]
         handle_z = 2 * STAMP_BASE_HALF[2] + STAMP_HANDLE_HALF[2]
         cap_z = handle_z + STAMP_HANDLE_HALF[2] + STAMP_CAP_HALF[2]
-        self.objects = (
+        return (
             ObjectSpec(
                 "stamp",
                 (
@@ -72,7 +113,9 @@ class PressStamp(BoundTask):
         """The ids this task reads (static ints); ``bind`` stores them as ``ids``."""
         b = scene.object_body_ids
         gid = lambda n: int(model.geom(n).id)
+        spring = {"spring": _common.SpringJoint.of(model, "stamp_spring", b["stamp"])} if self.hidden_physics else {}
         return dict(
+            **spring,
             stamp=b["stamp"],
             paper=b["paper"],
             stamp_adr=_common.free_joint_qpos_adr(model, b["stamp"]),
@@ -99,30 +142,73 @@ class PressStamp(BoundTask):
             "lifted": jnp.zeros((), bool),
             "done": jnp.zeros((), bool),
         }
+        if self.hidden_physics:
+            info["smudged"] = jnp.zeros((), bool)
+            info["spring_stiffness"] = _common.log_uniform(jax.random.fold_in(key, HIDDEN_STREAM),
+                                                           *HIDDEN_SPRING_STIFFNESS)
         return TaskInit(qpos=qpos, qvel=jnp.zeros((model.nv,), jnp.float32), info=info)
+
+    def physics(self, model, info) -> dict:
+        """The episode's face spring in the MJX model (``_common.SpringJoint.fields``: its
+        stiffness, the same preload); none for the nominal task."""
+        if not self.hidden_physics:
+            return {}
+        return self.ids["spring"].fields(model, info["spring_stiffness"], SPRING_PRELOAD)
 
     def update_info(self, info, data, tactile):
         del tactile
         ids = self.ids
         force = _common.contact_normal_force(data, [ids["face"]], [ids["sheet"]])
-        pressed = info["pressed"] | (force > PRESS_THRESHOLD)
+        pressed = info["pressed"] | (force > self.press_threshold)
         stamp_z = data.xpos[ids["stamp"], 2]
         paper_top = data.xpos[ids["paper"], 2] + PAPER_HALF[2]
         lifted = info["lifted"] | (stamp_z > LIFT_HEIGHT)
         done = info["done"] | (pressed & (stamp_z > paper_top + LIFT_HEIGHT))
-        return {
+        new = {
             "press_force": force,
             "max_press_force": jnp.maximum(info["max_press_force"], force),
             "pressed": pressed,
             "lifted": lifted,
             "done": done,
         }
+        if self.hidden_physics:
+            new["smudged"] = info["smudged"] | (force > self.smudge_force)
+            new["spring_stiffness"] = info["spring_stiffness"]
+        return new
 
     def success(self, info, data):
         del data
-        return info["done"]
+        return info["done"] & ~info["smudged"] if self.hidden_physics else info["done"]
 
     def progress(self, info, data):
         del data
-        press = jnp.clip(info["max_press_force"] / PRESS_THRESHOLD, 0.0, 1.0)
-        return 0.25 * info["lifted"] + 0.5 * press + 0.25 * info["done"]
+        press = jnp.clip(info["max_press_force"] / self.press_threshold, 0.0, 1.0)
+        p = 0.25 * info["lifted"] + 0.5 * press + 0.25 * info["done"]
+        return jnp.where(info["smudged"], 0.0, p) if self.hidden_physics else p
+
+
+def _sprung_fragment(specs) -> str:
+    """press_stamp_hidden's objects as MJCF: the nominal stamp's handle and knob on its free body,
+    its face on a child body sliding up into the handle against the spring (a preloaded joint
+    with a stiff stop at ``SPRING_TRAVEL``; the episode's stiffness comes from ``physics``), and
+    the nominal paper. Geometry, masses, colours and contact bits are the nominal objects'."""
+    f = lambda v: " ".join(f"{float(x):.6g}" for x in v)
+    stamp, paper = specs
+
+    def geom(g: GeomSpec) -> str:
+        return (f'<geom name="{g.name}" type="{g.type}" size="{f(g.size)}" pos="{f(g.pos)}" rgba="{f(g.rgba)}" '
+                f'friction="{f(g.friction)}" mass="{g.mass}" {OBJECT_CONTACT_ATTRS}/>')
+
+    face, handle, knob = stamp.geoms
+    nominal = SPRING_COMPILED_STIFFNESS
+    return f"""
+    <body name="stamp" pos="{f(stamp.pos)}"><freejoint name="stamp_free"/>
+      {geom(handle)}{geom(knob)}
+      <body name="stamp_face_body" pos="0 0 0">
+        <joint name="stamp_spring" type="slide" axis="0 0 1" range="0 {SPRING_TRAVEL}" stiffness="{nominal}"
+               springref="{-SPRING_PRELOAD / nominal:.6g}" damping="{SPRING_DAMPING}" armature="0.001"
+               solreflimit="0.01 1" solimplimit="0.95 0.99 0.001"/>
+        {geom(face)}
+      </body>
+    </body>
+    <body name="paper" pos="{f(paper.pos)}"><freejoint name="paper_free"/>{geom(paper.geoms[0])}</body>"""

@@ -56,6 +56,18 @@ the previous step; ``lifted`` latches once the eraser is ``LIFT_HEIGHT`` above t
 
 The cells do not change colour when cleared (``update_info`` cannot write the simulator
 state), so a camera sees all cells marked throughout; the cleared state is in ``info`` only.
+
+``WipeBoard(hidden_physics=True)`` (the task ``wipe_board_hidden``) hides the felt's spring: each
+episode's stiffness is drawn log-uniformly from ``HIDDEN_FELT_STIFFNESS`` (300 to 2400 N/m, 8x;
+the preload stays 1 N), from its own stream of the reset key, so the scene and its look are
+``wipe_board``'s for the same key, and the clearing band narrows to ``HIDDEN_FORCE_BAND``
+[3.5, 6.5] N. The spring sits inside the eraser: no camera sees it until it is pressed, and
+then only as a millimetre of travel (the band is 1.1 to 2.1 mm of compression on the stiffest
+felt, 7 to 14 mm on the softest). A wipe at any one height holds the band on a stiffness
+range of 2.4x at best (the band's ratio of spring forces), a third of the range in log terms:
+the press force must be read while pressing, as the pads' shear carries it. ``info`` holds the
+episode's ``felt_stiffness``; ``physics`` gives the MJX model fields that make the felt that
+stiff (``RigEnv.episode_model``).
 """
 from __future__ import annotations
 
@@ -92,6 +104,11 @@ KNOB_HALF = (0.03, 0.012, 0.006)
 HANDLE_Z = 2 * FELT_HALF[2] + HANDLE_HALF[2]  # handle centre above the eraser origin
 KNOB_Z = HANDLE_Z + HANDLE_HALF[2] + KNOB_HALF[2]
 GRASP_HEIGHT = HANDLE_Z + HANDLE_HALF[2] - 0.013  # tcp height above the origin (pad tops 3 mm under the knob)
+
+# wipe_board_hidden (see the module docstring)
+HIDDEN_FELT_STIFFNESS = (300.0, 2400.0)  # N/m, log-uniform per episode
+HIDDEN_FORCE_BAND = (3.5, 6.5)  # newtons: the clearing band of the hidden-stiffness variant
+HIDDEN_STREAM = 1  # jax.random.fold_in(key, HIDDEN_STREAM) draws the stiffness
 
 BOARD_X = (0.44, 0.54)
 BOARD_SIDE_Y = (0.09, 0.15)  # |y| of the board centre
@@ -160,8 +177,15 @@ class WipeBoard(BoundTask):
     episode_length = 90  # the expert is done by step 75 (100 keys), first success by step 68
     camera = CAMERA
 
-    def __init__(self):
+    force_band = (FORCE_LOW, FORCE_HIGH)
+
+    def __init__(self, hidden_physics: bool = False):
         self.objects = _fragment()
+        self.hidden_physics = hidden_physics
+        if hidden_physics:
+            self.name = "wipe_board_hidden"
+            self.force_band = HIDDEN_FORCE_BAND
+            self.episode_length = 110  # a soft felt takes more press steps
 
     def lookup(self, model, scene) -> dict:
         """The ids this task reads (static ints); ``bind`` stores them as ``ids``."""
@@ -173,6 +197,7 @@ class WipeBoard(BoundTask):
             felt_body=int(model.body("eraser_felt").id),
             eraser_adr=_common.free_joint_qpos_adr(model, b["eraser"]),
             spring_adr=jadr("eraser_spring"),
+            spring=_common.SpringJoint.of(model, "eraser_spring", b["eraser"]),
             board_adr=(jadr("board_x"), jadr("board_y"), jadr("board_z"), jadr("board_yaw")),
             felt=int(model.geom("eraser_felt").id),
             board_surface=int(model.geom("board_surface").id),
@@ -203,7 +228,16 @@ class WipeBoard(BoundTask):
             "lifted": jnp.zeros((), bool),
             "scratched": jnp.zeros((), bool),
         }
+        if self.hidden_physics:
+            info["felt_stiffness"] = _common.log_uniform(jax.random.fold_in(key, HIDDEN_STREAM), *HIDDEN_FELT_STIFFNESS)
         return TaskInit(qpos=qpos, qvel=jnp.zeros((model.nv,), jnp.float32), info=info)
+
+    def physics(self, model, info) -> dict:
+        """The episode's felt spring in the MJX model (``_common.SpringJoint.fields``: its
+        stiffness, the same preload); none for the nominal task."""
+        if not self.hidden_physics:
+            return {}
+        return self.ids["spring"].fields(model, info["felt_stiffness"], FELT_PRELOAD)
 
     # ---------------------------------------------------------------------------------
     def board_frame(self, data):
@@ -235,7 +269,8 @@ class WipeBoard(BoundTask):
         u = c * rel[0] + s * rel[1]  # board frame
         v = -s * rel[0] + c * rel[1]
         over = (jnp.abs(u - jnp.asarray(CELL_CENTRES, jnp.float32)) <= CELL_HALF) & (jnp.abs(v) <= CELL_HALF)
-        in_band = (force >= FORCE_LOW) & (force <= FORCE_HIGH)
+        low, high = self.force_band
+        in_band = (force >= low) & (force <= high)
         slid = jnp.linalg.norm(felt_xy - info["last_xy"]) >= MIN_SLIDE
         wiped = over & in_band & slid
         steps = info["wipe_steps"] + wiped.astype(jnp.float32)
