@@ -99,3 +99,17 @@ def test_default_demo_dirs_follow_the_tasks_and_arms(tmp_path):
     c.data.demo_tasks = "bimanual_lift"
     with pytest.raises(ValueError, match="num_arms=1"):
         demo_dirs(c)
+
+
+def test_keyframe_mode_reaches_the_pipeline_and_is_checked(tmp_path, rig_dataset):
+    from mla_jax.errors import ConfigError
+    from mla_jax.training.config import validate
+    from mla_jax.training.data import data_config
+
+    c = tiny_config("post", tmp_path, **{"data.synthetic": False, "data.dataset_dirs": rig_dataset})
+    assert data_config(c, model_config(c), [rig_dataset]).keyframes.mode is None  # each dataset's default
+    c.data.keyframe_mode = "dense"  # the future losses' adjacent-frames ablation
+    assert data_config(c, model_config(c), [rig_dataset]).keyframes.mode == "dense"
+    c.data.keyframe_mode = "every"
+    with pytest.raises(ConfigError, match="config.data.keyframe_mode='every'; '' or one of peract, rig, dense"):
+        validate(c)

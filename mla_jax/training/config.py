@@ -136,6 +136,9 @@ def default_config(stage: str) -> ml_collections.ConfigDict:
     # 'recorded' + 'all' trains a per-control-step policy on the demonstrations' own actions
     c.data.action_source = ""  # '' | 'recorded' | 'keyframe'
     c.data.anchors = ""  # '' | 'keyframes' | 'all'
+    # the keyframe rule (data.keyframes): '' each dataset's default ('rig' for the rig's), 'peract',
+    # 'rig', or 'dense' (every frame: the future losses' 'adjacent frames' ablation)
+    c.data.keyframe_mode = ""
     # keep processed samples in memory after the first epoch: 'auto' (datasets under 2 GB on disk),
     # 'on' or 'off'
     c.data.cache_samples = "auto"
@@ -225,6 +228,11 @@ def validate(config: ml_collections.ConfigDict) -> None:
         raise ConfigError(f"config.data.action_source={config.data.action_source!r}; '', 'recorded' or 'keyframe'")
     if config.data.anchors not in ("", "keyframes", "all"):
         raise ConfigError(f"config.data.anchors={config.data.anchors!r}; '', 'keyframes' or 'all'")
+    from mla_jax.data.config import KEYFRAME_MODES
+
+    mode = config.data.get("keyframe_mode", "")
+    if mode and mode not in KEYFRAME_MODES:
+        raise ConfigError(f"config.data.keyframe_mode={mode!r}; '' or one of {', '.join(KEYFRAME_MODES)}")
     h, k = int(config.model.action_horizon), int(config.eval.execute_steps)
     if h < 1 or not 0 <= k <= h:
         raise ConfigError(f"config.eval.execute_steps={k} must be in [0, config.model.action_horizon={h}] "

@@ -187,6 +187,7 @@ def _cache_samples(config, dirs) -> bool:
 def data_config(config, model: MLAConfig, dirs):
     """The pipeline's :class:`mla_jax.data.DataConfig` for TFDS version dirs ``<root>/<name>/<version>``."""
     from mla_jax.data import DataConfig, DatasetConfig
+    from mla_jax.data.config import KeyframeConfig
 
     datasets = []
     for d in dirs:
@@ -197,6 +198,7 @@ def data_config(config, model: MLAConfig, dirs):
                                       action_source=config.data.action_source or None,
                                       anchors=config.data.anchors or None))
     return DataConfig(datasets=tuple(datasets), max_text_len=model.max_text_len,
+                      keyframes=KeyframeConfig(mode=str(config.data.get("keyframe_mode", "")) or None),
                       shuffle_buffer=int(config.data.shuffle_buffer),
                       privileged_state=bool(config.data.privileged_state),
                       object_positions=object_position_objects(config) > 0,
