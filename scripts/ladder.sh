@@ -6,7 +6,8 @@
 # Each rung: expert demonstrations (reused when present) -> SFT -> closed-loop evaluation on reset
 # keys that no demonstration used, with Wilson 95% intervals. Outputs under $OUT
 # (default runs/ladder/<rung>_<task>): train/ (checkpoints, metrics.jsonl), eval/report.json.
-# Extra arguments go to train.py (e.g. --config.steps=500).
+# Extra arguments go to train.py (e.g. --config.steps=500). STAGE=post trains with configs/post.py
+# (future prediction; pass --config.init_from=an SFT run), EVAL=0 skips the evaluation.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 RUNG=${RUNG:-privileged}
@@ -86,6 +87,8 @@ case "$RUNG" in
   *) echo "unknown RUNG=$RUNG (privileged | full)" >&2; exit 2 ;;
 esac
 
-python train.py --config configs/sft.py "${common[@]}" "${rung[@]}" "$@"
-python evaluate.py --checkpoint "$OUT/train" --tasks "$TASK" --episodes "$EVAL_EPISODES" \
-  --batch "$EVAL_BATCH" --out "$OUT/eval"
+python train.py --config "configs/${STAGE:-sft}.py" "${common[@]}" "${rung[@]}" "$@"
+if [ "${EVAL:-1}" != 0 ]; then
+  python evaluate.py --checkpoint "$OUT/train" --tasks "$TASK" --episodes "$EVAL_EPISODES" \
+    --batch "$EVAL_BATCH" --out "$OUT/eval"
+fi

@@ -24,15 +24,16 @@ PRESS_STEP = 0.003  # metres per control step while pressing (about 1.8 N of fel
 # the loop stable on the stiffest (gain x stiffness 1.13 there, 0.14 on the softest).
 NOMINAL_STIFFNESS = float(np.sqrt(task_mod.HIDDEN_FELT_STIFFNESS[0] * task_mod.HIDDEN_FELT_STIFFNESS[1]))
 HIDDEN_GAIN = 0.4 / NOMINAL_STIFFNESS
-HIDDEN_WIPE_FORCE = 0.5 * sum(task_mod.HIDDEN_FORCE_BAND)  # newtons the expert holds while wiping
-# The rule's target: at this gain the hand's give under load leaves the force ~1.3 N under it
-# (3.75-4.04 N for a target of 5.3 N over 16 keys of 330-2250 N/m)
+HIDDEN_WIPE_FORCE = 0.5 * sum(task_mod.HIDDEN_FORCE_BAND)  # newtons: the band's middle
+# The rule's target: at this gain the hand's give under load leaves the force under it (4.4-4.7 N
+# held for 6.3 N over 16 keys of 300-2250 N/m, the stiffer felts lower)
 HIDDEN_TARGET = HIDDEN_WIPE_FORCE + 1.3
 FELT_WEIGHT = task_mod.FELT_MASS * 9.81  # newtons the felt adds to its spring's force on the board
 # The touch-blind expert presses the felt to the compression that gives HIDDEN_WIPE_FORCE on the
 # nominal felt and holds that height (from the exact poses of the board and the eraser); its
 # height rule, too, settles short under load, by ~0.8 mm (3.3-3.5 mm held for 4.25 mm asked,
-# over 16 keys), which the aim includes
+# over 16 keys), which the aim includes; that offset stays, so its press phase ends at the
+# phase's 30-step timeout rather than on reaching the depth
 BLIND_SAG = 0.0008
 BLIND_COMPRESSION = (HIDDEN_WIPE_FORCE - task_mod.FELT_PRELOAD - FELT_WEIGHT) / NOMINAL_STIFFNESS + BLIND_SAG
 
@@ -41,8 +42,9 @@ def make_expert(env: RigEnv, *, blind: bool = False) -> Expert:
     """Grasp the eraser's handle from above, carry it to the start of the row with the felt's
     long axis along the row, lower it to just above the board, press down in small steps until
     the felt force is inside the band, then wipe along the row at constant speed while a proportional
-    force rule (privileged felt/board force from ``info``; on ``wipe_board_hidden`` the pads' shear) moves the hand up or down to hold
-    the middle of the band; turn at each end of the row until every cell is cleared; lift.
+    force rule (privileged felt/board force from ``info``; on ``wipe_board_hidden`` the pads'
+    shear) moves the hand up or down to hold the middle of the band; turn at each end of the row
+    until every cell is cleared; lift.
 
     On ``wipe_board_hidden`` the press steps and the rule's gain are set for the range of felt
     stiffnesses (``HIDDEN_GAIN``). ``blind`` (that task only): the touch-blind variant, whose

@@ -6,8 +6,8 @@ as the stamp's press or the fragile box's break), a success predicate and a prog
 in [0, 1]. Its scripted expert is ``mla_jax.sim.experts.make_expert(env)``.
 
 * ``press_stamp``: pick a stamp, press it on paper past a contact-force threshold, lift it.
-* ``press_stamp_hidden``: the same with a self-inking stamp whose hidden spring (500-4000 N/m)
-  sets how deep a press of 8 N goes, and a smudge limit of 16 N.
+* ``press_stamp_hidden``: the same with a self-inking stamp whose hidden spring (250-2000 N/m)
+  sets how deep a press must go: past 4 N, and never over 8 N (the print smudges).
 * ``lift_fragile``: lift a box that breaks if either pad's normal force exceeds a limit.
 * ``wipe_board``: pick a sprung eraser and wipe a row of marked cells; a cell clears only while
   the felt slides over it with a contact force inside [3, 8] N.
