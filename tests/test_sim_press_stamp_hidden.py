@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
+from mla_jax.evaluation.report import wilson_interval
 from mla_jax.sim import env as env_lib
 from mla_jax.sim.scene import build_scene
 from mla_jax.sim.tasks import _common, get_task, press_stamp
@@ -118,11 +119,6 @@ def test_the_spring_follows_each_episodes_stiffness_and_the_press_counts_between
     assert bool(task.success(clean, None)) and float(task.progress(clean, None)) == pytest.approx(1.0)
 
 
-def _wilson_upper(successes: int, n: int, z: float = 1.96) -> float:
-    p = successes / n
-    return (p + z * z / (2 * n) + z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n))) / (1 + z * z / n)
-
-
 @pytest.mark.slow  # two expert-rollout compiles and 200 episodes: ~10 min on 2 cores
 def test_hidden_spring_needs_touch_the_blind_expert_fails_where_the_touch_expert_succeeds():
     """Reset keys 0..99: the touch expert (the press read from its pads' shear) >= 90 %; the
@@ -153,7 +149,7 @@ def test_hidden_spring_needs_touch_the_blind_expert_fails_where_the_touch_expert
     blind_succ, ks = outcomes[True]
     np.testing.assert_allclose(ks, outcomes[False][1])  # the same hidden springs for both
     print(f"press_stamp_hidden: touch expert {rates[False]:.0%}, touch-blind {rates[True]:.0%} over 100 keys "
-          f"(blind upper 95% bound {_wilson_upper(int(blind_succ.sum()), 100):.0%})")
+          f"(blind upper 95% bound {wilson_interval(int(blind_succ.sum()), 100)[1]:.0%})")
     assert rates[False] >= 0.9
     assert rates[True] <= rates[False] - 0.3
     k_nom = expert_mod.NOMINAL_STIFFNESS

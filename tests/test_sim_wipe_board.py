@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
+from mla_jax.evaluation.report import wilson_interval
 from mla_jax.sim import env as env_lib
 from mla_jax.sim.experts.base import make_expert_rollout
 from mla_jax.sim.experts.wipe_board import make_expert
@@ -302,11 +303,6 @@ def test_expert_success_rate_over_100_episodes():
     assert np.max(peak) < wipe_board.SCRATCH_FORCE
 
 
-def _wilson_upper(successes: int, n: int, z: float = 1.96) -> float:
-    p = successes / n
-    return (p + z * z / (2 * n) + z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n))) / (1 + z * z / n)
-
-
 @pytest.mark.slow  # two expert-rollout compiles and 200 episodes: ~10 min on 2 cores
 def test_hidden_stiffness_needs_touch_the_blind_expert_fails_where_the_touch_expert_succeeds():
     """wipe_board_hidden over reset keys 0..99: the touch expert (its force read from the pads'
@@ -342,7 +338,7 @@ def test_hidden_stiffness_needs_touch_the_blind_expert_fails_where_the_touch_exp
         else:
             blind_succ = np.asarray(succ)
     print(f"wipe_board_hidden: touch expert {rates[False]:.0%}, touch-blind {rates[True]:.0%} over 100 keys "
-          f"(blind upper 95% bound {_wilson_upper(int(blind_succ.sum()), 100):.0%})")
+          f"(blind upper 95% bound {wilson_interval(int(blind_succ.sum()), 100)[1]:.0%})")
     assert rates[False] >= 0.9
     assert rates[True] <= rates[False] - 0.3
     # the blind expert fails at both ends of the range: too light on soft felts, too hard on stiff

@@ -300,16 +300,17 @@ def _arm_actuators(p: str) -> str:
     return "\n    ".join(lines)
 
 
+def geom_xml(g: GeomSpec, name: str) -> str:
+    """One object geom as MJCF, with the object contact bits (or none for a visual-only geom):
+    what ``ObjectSpec`` objects compile to, for task fragments that nest the same geoms."""
+    contact = OBJECT_CONTACT_ATTRS if g.collide else _VISUAL_ATTRS
+    mass = f' mass="{g.mass}"' if g.mass is not None else ""
+    return (f'<geom name="{name}" type="{g.type}" size="{_fmt(g.size)}" pos="{_fmt(g.pos)}" '
+            f'quat="{_fmt(g.quat)}" rgba="{_fmt(g.rgba)}" friction="{_fmt(g.friction)}" {contact}{mass}/>')
+
+
 def _object_xml(obj: ObjectSpec) -> str:
-    geoms = []
-    for k, g in enumerate(obj.geoms):
-        name = g.name or f"{obj.name}_geom{k}"
-        contact = OBJECT_CONTACT_ATTRS if g.collide else _VISUAL_ATTRS
-        mass = f' mass="{g.mass}"' if g.mass is not None else ""
-        geoms.append(
-            f'<geom name="{name}" type="{g.type}" size="{_fmt(g.size)}" pos="{_fmt(g.pos)}" '
-            f'quat="{_fmt(g.quat)}" rgba="{_fmt(g.rgba)}" friction="{_fmt(g.friction)}" {contact}{mass}/>'
-        )
+    geoms = [geom_xml(g, g.name or f"{obj.name}_geom{k}") for k, g in enumerate(obj.geoms)]
     joint = f'<freejoint name="{obj.name}_free"/>' if obj.free else ""
     return (
         f'<body name="{obj.name}" pos="{_fmt(obj.pos)}" quat="{_fmt(obj.quat)}">{joint}'

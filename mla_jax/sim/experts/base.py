@@ -101,6 +101,14 @@ def pinched(sim: SimState, arm: ArmInfo, point: jax.Array, arm_index: int = 0) -
     return (jnp.linalg.norm(pos - point) < PINCH_REACH) & (both_pads > PINCH_FORCE)
 
 
+def felt_press(sim: SimState, held_weight: float, arm_index: int = 0) -> jax.Array:
+    """The push (N) on an object held by arm ``arm_index`` from below, as its pads feel it: the
+    object's weight ``held_weight`` less the two pads' shear along the fingertips (tactile values
+    4 and 10 of the arm: F_t1 of the left and right pad), which carry the weight while it hangs and
+    the push less the weight once it presses on something. -> f32[]"""
+    return held_weight - sim.tactile[arm_index, 4] - sim.tactile[arm_index, 10]
+
+
 def move_action(pos, rpy, target_pos, target_rpy, grip, max_step, max_rot=0.15) -> jax.Array:
     """One arm's action towards a target pose, at most ``max_step`` metres and ``max_rot`` rad.
 

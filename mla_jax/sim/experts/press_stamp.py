@@ -5,8 +5,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from mla_jax.sim.env import RigEnv, SimState
-from mla_jax.sim.experts.base import (Expert, ExpertState, advance, initial_expert_state, move_action, pinched, select,
-                                      tcp, wrap_angle, wrap_half)
+from mla_jax.sim.experts.base import (Expert, ExpertState, advance, felt_press, initial_expert_state, move_action,
+                                      pinched, select, tcp, wrap_angle, wrap_half)
 from mla_jax.sim.tasks import press_stamp as task_mod
 from mla_jax.sim.tasks._common import body_yaw
 
@@ -70,7 +70,7 @@ def make_expert(env: RigEnv, *, blind: bool = False) -> Expert:
             press_z = pos[2] + jnp.clip(depth_error, -MAX_PRESS_STEP, MAX_PRESS_STEP)
             pressed = ((jnp.abs(depth_error) < BLIND_REACHED) & (es.timer >= BLIND_HOLD)) | (es.timer >= BLIND_TIMEOUT)
         elif hidden:
-            force = stamp_weight - sim.tactile[0, 4] - sim.tactile[0, 10]  # what the pads feel of the press
+            force = felt_press(sim, stamp_weight)  # what the pads feel of the press
             step = jnp.where(force < 0.5, MAX_PRESS_STEP,  # no more before contact: 2 mm on the stiffest spring is 5.4 N
                              jnp.clip(PRESS_GAIN * (PRESS_TARGET - force), MIN_PRESS_STEP, MAX_PRESS_STEP))
             press_z = pos[2] - step

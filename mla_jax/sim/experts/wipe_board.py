@@ -6,7 +6,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from mla_jax.sim.env import RigEnv, SimState
-from mla_jax.sim.experts.base import Expert, ExpertState, advance, move_action, select, tcp, wrap_angle, wrap_half
+from mla_jax.sim.experts.base import (Expert, ExpertState, advance, felt_press, move_action, select, tcp, wrap_angle,
+                                      wrap_half)
 from mla_jax.sim.tasks import wipe_board as task_mod
 from mla_jax.sim.tasks._common import body_yaw
 
@@ -73,10 +74,9 @@ def make_expert(env: RigEnv, *, blind: bool = False) -> Expert:
         felt_z = d.xpos[task.ids["felt_body"], 2]
         centre, board_yaw = task.board_frame(d)
         axis = jnp.stack([jnp.cos(board_yaw), jnp.sin(board_yaw)])
-        # hidden: the press force as touch reads it, the eraser's weight less the pads' shear
-        # along the fingertips (what they carry of the felt's push; the felt/board contact is
-        # frictionless); within 0.02 N of the felt/board force while wiping
-        force = (eraser_weight - sim.tactile[0, 4] - sim.tactile[0, 10]) if hidden else sim.info["press_force"]
+        # hidden: the press force as touch reads it (the felt/board contact is frictionless, so the
+        # pads carry all of the felt's push); within 0.02 N of the felt/board force while wiping
+        force = felt_press(sim, eraser_weight) if hidden else sim.info["press_force"]
         cleared = jnp.all(sim.info["cleared"])
         # Pass direction along the row (+1 / -1), kept in memory[1]; the first pass runs +u.
         direction = jnp.where(es.memory[1] == 0.0, 1.0, es.memory[1])

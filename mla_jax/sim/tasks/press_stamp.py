@@ -32,7 +32,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from mla_jax.sim.scene import OBJECT_CONTACT_ATTRS, CameraSpec, GeomSpec, ObjectSpec
+from mla_jax.sim.scene import CameraSpec, GeomSpec, ObjectSpec, geom_xml
 from mla_jax.sim.task_api import BoundTask, TaskInit
 from mla_jax.sim.tasks import _common
 
@@ -194,11 +194,7 @@ def _sprung_fragment(specs) -> str:
     the nominal paper. Geometry, masses, colours and contact bits are the nominal objects'."""
     f = lambda v: " ".join(f"{float(x):.6g}" for x in v)
     stamp, paper = specs
-
-    def geom(g: GeomSpec) -> str:
-        return (f'<geom name="{g.name}" type="{g.type}" size="{f(g.size)}" pos="{f(g.pos)}" rgba="{f(g.rgba)}" '
-                f'friction="{f(g.friction)}" mass="{g.mass}" {OBJECT_CONTACT_ATTRS}/>')
-
+    geom = lambda g: geom_xml(g, g.name)
     face, handle, knob = stamp.geoms
     nominal = SPRING_COMPILED_STIFFNESS
     return f"""
