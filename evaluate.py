@@ -6,6 +6,7 @@
     python evaluate.py --checkpoint WORKDIR --tasks press_stamp --baseline  # + the Python-loop baseline
     python evaluate.py --checkpoint POST_WORKDIR --predictions 4 [--data DIR]  # next-keyframe figures
     python evaluate.py --checkpoint WORKDIR --tasks lift_fragile --execution keyframes [--keyframe-timeout 15]
+    python evaluate.py --checkpoint WORKDIR --tasks press_stamp --probe colour  # unseen colours, sizes, a distractor
 
 Each batch of B environments is one compiled program (render -> point cloud -> tokenize ->
 KV-cached DDIM -> unnormalize -> IK -> physics, scanned over the episode). The report
@@ -24,6 +25,10 @@ pose from the measured pose, within the rig's per-step limits, until it is reach
 MLA). The default follows the checkpoint: 'keyframes' when it was trained on keyframe actions
 (its ``data.action_source``, or the registry default of its datasets when that is '': the rig's
 is 'keyframe'), else 'chunks'.
+
+Generalization probes (``--probe colour|size|distractor``, ``mla_jax.sim.probes``): the same
+reset keys with unseen object colours, unseen sizes of the grasped part, or an extra object on
+the table; the report goes to ``CHECKPOINT/eval_probe_<probe>`` unless ``--out`` says otherwise.
 """
 from __future__ import annotations
 
@@ -44,6 +49,7 @@ from mla_jax.errors import report_user_errors
 from mla_jax.evaluation import report as report_lib
 from mla_jax.evaluation import rollout, video
 from mla_jax.model import diffusion
+from mla_jax.sim.probes import PROBES
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -54,6 +60,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--blind", choices=("tactile",), default=None,
                    help="with --expert: the touch-blind expert (its force decisions replaced by the nominal "
                         "episode's; tasks with hidden physics, mla_jax.sim.experts.BLIND_EXPERTS)")
+    p.add_argument("--probe", choices=PROBES, default=None,
+                   help="a generalization probe applied to every episode (mla_jax.sim.probes)")
     p.add_argument("--tasks", default="", help="comma-separated task names (required unless --predictions)")
     p.add_argument("--episodes", type=int, default=10, help="episodes per task")
     p.add_argument("--batch", type=int, default=8, help="environments simulated at once")
@@ -158,6 +166,10 @@ def evaluate_task(args, name: str, out_dir: pathlib.Path) -> tuple[report_lib.Ta
     from mla_jax.sim.tasks import get_task
 
     task = get_task(name)
+    if args.probe:
+        from mla_jax.sim.probes import probe_task
+
+        task = probe_task(task, args.probe)  # keeps the name: the same reset keys and statistics
     bundle = None if args.expert else load_bundle(args.checkpoint, name, ema=not args.no_ema)
     # a wrist-camera policy needs the camera on the hand rendered (the tasks leave it off)
     wrist = bundle is not None and "wrist_image" in bundle.config.modalities
@@ -227,8 +239,9 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     enable_compile_cache()
     names = [t.strip() for t in args.tasks.split(",") if t.strip()]
-    out_dir = args.out or ((args.checkpoint / "eval") if args.checkpoint else pathlib.Path(
-        "eval_expert_blind" if args.blind else "eval_expert"))
+    suffix = f"_probe_{args.probe}" if args.probe else ""
+    out_dir = args.out or ((args.checkpoint / f"eval{suffix}") if args.checkpoint else pathlib.Path(
+        ("eval_expert_blind" if args.blind else "eval_expert") + suffix))
     if args.predictions:
         from mla_jax.evaluation import predictions
 
@@ -249,6 +262,7 @@ def main(argv=None) -> int:
         "episodes": args.episodes,
         "batch": args.batch,
         "seed": args.seed,
+        "probe": args.probe,
         "reset_keys": f"episodes of {args.demo_resets}" if args.demo_resets else "fresh (evaluation_keys)",
         # the execution overrides (None: the checkpoint's own settings)
         "overrides": {"ddim_steps": args.ddim_steps, "execute_steps": args.execute_steps,

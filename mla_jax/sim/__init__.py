@@ -2,7 +2,7 @@
 
 Public surface:
 
-* ``scene``: ``build_scene``, ``ObjectSpec``, ``GeomSpec``, ``CameraSpec``, ``PhysicsSpec``,
+* ``scene``: ``build_scene``, ``ObjectSpec``, ``object_xml``, ``GeomSpec``, ``CameraSpec``, ``PhysicsSpec``,
   ``SceneInfo``/``ArmInfo`` (ids), ``OBJECT_CONTACT_ATTRS`` for XML-fragment objects.
 * ``control``: actions -> joint targets (``ik_targets``), ``arm_state``, ``tcp_pose``, Euler helpers.
 * ``tactile``: ``tactile_readings`` (f32[A, 12]), ``pad_tactile``, ``pad_features``.
@@ -10,6 +10,7 @@ Public surface:
 * ``task_api``: the ``Task`` protocol, ``TaskInit``, ``FreeTask``.
 * ``env``: ``make_env``/``RigEnv`` (``reset``, ``step``, ``observe``), ``SimState``,
   ``RigObservation``, ``make_rollout``/``rollout``.
+* ``probes``: ``probe_task(task, 'colour' | 'size' | 'distractor')``, generalization probes.
 
 Submodules are imported explicitly (``from mla_jax.sim.env import make_env``) so that importing
 one part does not compile or load the others.

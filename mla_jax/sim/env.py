@@ -215,7 +215,8 @@ class RigEnv:
         ``num_valid_points = 0`` and nothing is ray cast: for policies that read only the
         proprioceptive, tactile or privileged fields.
         """
-        m, d, scene = self.mjx_model, state.data, self.scene
+        # the episode's model: a probe's colours and sizes (mla_jax.sim.probes) are what the cameras see
+        m, d, scene = self.episode_model(state.info), state.data, self.scene
         cam = scene.main_camera
         if render:
             rgb, depth, points, geom_id = camera_lib.render(m, d, cam, scene.camera_ids[0])

@@ -309,7 +309,8 @@ def geom_xml(g: GeomSpec, name: str) -> str:
             f'quat="{_fmt(g.quat)}" rgba="{_fmt(g.rgba)}" friction="{_fmt(g.friction)}" {contact}{mass}/>')
 
 
-def _object_xml(obj: ObjectSpec) -> str:
+def object_xml(obj: ObjectSpec) -> str:
+    """An ``ObjectSpec`` as an MJCF body (with its free joint), as ``build_scene`` inserts it."""
     geoms = [geom_xml(g, g.name or f"{obj.name}_geom{k}") for k, g in enumerate(obj.geoms)]
     joint = f'<freejoint name="{obj.name}_free"/>' if obj.free else ""
     return (
@@ -349,14 +350,14 @@ def build_scene(
     bases = [(0.0, 0.0, 0.0)] if num_arms == 1 else [(0.0, ARM_BASE_Y_DUAL, 0.0), (0.0, -ARM_BASE_Y_DUAL, 0.0)]
 
     if objects is None:
-        object_xml, object_names = "", []
+        objects_xml, object_names = "", []
     elif isinstance(objects, str):
-        object_xml, object_names = objects, None
+        objects_xml, object_names = objects, None
     else:
         names = [o.name for o in objects]
         if len(set(names)) != len(names):
             raise ValueError(f"object names must be unique, got {names}")
-        object_xml, object_names = "".join(_object_xml(o) for o in objects), names
+        objects_xml, object_names = "".join(object_xml(o) for o in objects), names
 
     cams = [camera]
     xy = _lookat_xyaxes(camera.pos, camera.lookat)
@@ -398,7 +399,7 @@ def build_scene(
     <geom name="table" type="box" pos="0.5 0 -0.02" size="0.45 0.6 0.02" material="table_mat" {_TABLE_ATTRS}/>
     {cam_xml}
     {arms_xml}
-    {object_xml}
+    {objects_xml}
   </worldbody>
   <equality>{equalities}</equality>
   <actuator>
