@@ -135,12 +135,11 @@ class ProbedTask(BoundTask):
         elif self.probe == "size":
             info["probe_scale"] = sample_scale(k)
         else:
-            qpos = qpos.at[ids["distractor_adr"]:ids["distractor_adr"] + 7].set(
-                self._distractor_pose(k, qpos))
+            qpos = _common.place_free_body(qpos, ids["distractor_adr"], *self._distractor_pose(k, qpos))
         return TaskInit(qpos=qpos, qvel=init.qvel, info=info)
 
-    def _distractor_pose(self, key, qpos) -> jax.Array:
-        """The distractor's free-joint qpos f32[7]: the first of ``DISTRACTOR_CANDIDATES`` random
+    def _distractor_pose(self, key, qpos) -> tuple:
+        """The distractor's position f32[3] and heading f32[]: the first of ``DISTRACTOR_CANDIDATES`` random
         positions in the region clear of every task object, or the clearest one if none is."""
         ids = self.ids["probe"]
         k_xy, k_yaw = jax.random.split(key)
@@ -153,8 +152,7 @@ class ProbedTask(BoundTask):
         clear = margin >= DISTRACTOR_CLEARANCE
         best = jnp.where(jnp.any(clear), jnp.argmax(clear), jnp.argmax(margin))
         pos = jnp.array([xy[best, 0], xy[best, 1], DISTRACTOR_HALF[2]])
-        yaw = jax.random.uniform(k_yaw, (), minval=-jnp.pi, maxval=jnp.pi)
-        return jnp.concatenate([pos, _common.yaw_quat(yaw)])
+        return pos, jax.random.uniform(k_yaw, (), minval=-jnp.pi, maxval=jnp.pi)
 
     def update_info(self, info, data, tactile):
         probe_keys = {k: v for k, v in info.items() if k.startswith("probe_")}
