@@ -6,7 +6,8 @@ Without ``--checkpoint`` it serves an untrained policy of ``--preset`` (all moda
 statistics) so that the figures measure serving, not a particular run. Each client sends
 ``--requests`` observations one after another over its own connection; the server runs with
 batching (``--max-batch``, ``--max-wait-ms``) and, in the same run, without. The in-process
-baseline calls ``ServedPolicy.infer`` directly on one request (no websocket, no msgpack).
+baseline calls ``ServedPolicy.infer`` directly on one request (no websocket, no msgpack), and on
+batches of each bucket size: its cost per observation bounds what coalescing requests can give.
 One line of JSON per setting.
 """
 from __future__ import annotations
@@ -105,6 +106,17 @@ def main(argv=None) -> int:
         times.append(time.perf_counter() - t)
     in_process_ms = statistics.median(times) * 1000
     print(json.dumps({"setting": "in-process ServedPolicy.infer, 1 request", "p50_ms": round(in_process_ms, 2)}))
+    # The most batching can give: the policy's own cost per observation in one call of each size
+    # (no server). Where it stays flat the call is compute-bound and coalescing cannot pay.
+    for size in sorted({b for b in policy.buckets if b <= 8} | {policy.max_batch}):
+        times = []
+        for _ in range(7):
+            t = time.perf_counter()
+            policy.infer(one * size)
+            times.append(time.perf_counter() - t)
+        per = statistics.median(times) * 1000 / size
+        print(json.dumps({"setting": f"in-process ServedPolicy.infer, batch {size}", "ms_per_observation": round(per, 2),
+                          "speedup_over_batch_1": round(in_process_ms / per, 2)}))
 
     counts = [int(c) for c in args.clients.split(",")]
     for batching in (True, False):
