@@ -1,0 +1,35 @@
+#!/usr/bin/env bash
+# A multisensory rig policy from scratch, the full rung's recipe in one command:
+#   TASK=lift_fragile bash scripts/rig_policy.sh [extra --config.x=y overrides for train.py]
+# 1. EPISODES expert demonstrations and SFT_STEPS of SFT on them (scripts/ladder.sh, RUNG=full:
+#    image, point cloud, tactile, state and text into the rig preset), evaluated on fresh keys;
+# 2. ROUNDS rounds of expert takeover (scripts/takeover.sh): the latest policy drives, the scripted
+#    expert takes over and finishes its episodes, and ROUND_STEPS more steps train on the
+#    demonstrations and every round's takeovers; each round is evaluated the same way.
+# Outputs under OUT: demos/, sft/, round<N>/ (each with train/ and eval/report.json). A killed
+# run picks up where it stopped when called again with the same settings (finished demonstrations
+# and takeovers are kept, training resumes from its last checkpoint).
+# The defaults are the settings that took lift_fragile from scratch to its README figures; see
+# "The full rung" in the README for what each choice was measured against.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+export RUNG=full
+export TASK=${TASK:-lift_fragile}
+export BATCH=${BATCH:-64}
+export IMAGE_SHIFT=${IMAGE_SHIFT:-0}
+export POINT_JITTER=${POINT_JITTER:-0}
+export POINT_POS=${POINT_POS:-hand}
+ROUNDS=${ROUNDS:-1}
+OUT=${OUT:-runs/rig_policy_$TASK}
+export DEMOS=${DEMOS:-$OUT/demos}
+
+OUT="$OUT/sft" STEPS="${SFT_STEPS:-4000}" bash scripts/ladder.sh "$@"
+checkpoint="$OUT/sft/train"
+prior=""
+for round in $(seq 1 "$ROUNDS"); do
+  CKPT="$checkpoint" OUT="$OUT/round$round" STEPS="${ROUND_STEPS:-2000}" SEED=$((round + 1)) PRIOR="$prior" \
+    bash scripts/takeover.sh "$@"
+  prior="${prior:+$prior,}$OUT/round$round/data/mla_rig_${TASK}_takeover/1.0.0"
+  checkpoint="$OUT/round$round/train"
+done
+echo "policy: $checkpoint (evaluations: $OUT/*/eval/report.json)"
