@@ -3,14 +3,16 @@
 #   TASK=lift_fragile bash scripts/rig_policy.sh [extra --config.x=y overrides for train.py]
 # 1. EPISODES expert demonstrations and SFT_STEPS of SFT on them (scripts/ladder.sh, RUNG=full:
 #    image, point cloud, tactile, state and text into the rig preset), evaluated on fresh keys;
-# 2. ROUNDS rounds of expert takeover (scripts/takeover.sh): the latest policy drives, the scripted
-#    expert takes over and finishes its episodes, and ROUND_STEPS more steps train on the
-#    demonstrations and every round's takeovers; each round is evaluated the same way.
+# 2. ROUNDS rounds of expert takeover (scripts/takeover.sh; default none): the latest policy
+#    drives, the scripted expert takes over and finishes its episodes, and ROUND_STEPS more steps
+#    train on the demonstrations and every round's takeovers; each round is evaluated the same way.
 # Outputs under OUT: demos/, sft/, round<N>/ (each with train/ and eval/report.json). A killed
 # run picks up where it stopped when called again with the same settings (finished demonstrations
 # and takeovers are kept, training resumes from its last checkpoint).
-# The defaults are the settings that took lift_fragile from scratch to its README figures; see
-# "The full rung" in the README for what each choice was measured against.
+# The defaults are the settings that took lift_fragile from scratch to 37 / 50 and 82 / 100 on
+# fresh keys in 64 min of SFT; one takeover round after that lowered it (24 / 50), while on
+# press_stamp three rounds took a 17 / 50 policy (12k steps) to 34 / 50 (ROUNDS=3). See "The full rung" in
+# the README for what each choice was measured against.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export RUNG=full
@@ -19,7 +21,7 @@ export BATCH=${BATCH:-64}
 export IMAGE_SHIFT=${IMAGE_SHIFT:-0}
 export POINT_JITTER=${POINT_JITTER:-0}
 export POINT_POS=${POINT_POS:-hand}
-ROUNDS=${ROUNDS:-1}
+ROUNDS=${ROUNDS:-0}
 OUT=${OUT:-runs/rig_policy_$TASK}
 export DEMOS=${DEMOS:-$OUT/demos}
 
