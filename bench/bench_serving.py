@@ -107,7 +107,7 @@ def main(argv=None) -> int:
     in_process_ms = statistics.median(times) * 1000
     print(json.dumps({"setting": "in-process ServedPolicy.infer, 1 request", "p50_ms": round(in_process_ms, 2)}))
     # The most batching can give: the policy's own cost per observation in one call of each size
-    # (no server). Where it stays flat the call is compute-bound and coalescing cannot pay.
+    # (no server). Where it does not fall with the batch, coalescing requests cannot pay.
     for size in sorted({b for b in policy.buckets if b <= 8} | {policy.max_batch}):
         times = []
         for _ in range(7):

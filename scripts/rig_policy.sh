@@ -9,10 +9,11 @@
 # Outputs under OUT: demos/, sft/, round<N>/ (each with train/ and eval/report.json). A killed
 # run picks up where it stopped when called again with the same settings (finished demonstrations
 # and takeovers are kept, training resumes from its last checkpoint).
-# The defaults are the settings that took lift_fragile from scratch to 37 / 50 and 82 / 100 on
-# fresh keys in 64 min of SFT; one takeover round after that lowered it (24 / 50), while on
-# press_stamp three rounds took a 17 / 50 policy (12k steps) to 34 / 50 (ROUNDS=3). See "The full rung" in
-# the README for what each choice was measured against.
+# The defaults are the settings that took lift_fragile from scratch to 45 / 50 and 83 / 100 on
+# fresh keys at the 3k-step checkpoint (sft/train/checkpoints/3000, 52 min) and 37 / 50 and
+# 82 / 100 at the end (64 min); one takeover round after that lowered it (24 / 50), while on
+# press_stamp three rounds took a 17 / 50 policy (12k steps) to 34 / 50 (ROUNDS=3). See "The full
+# rung" in the README for what each choice was measured against.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export RUNG=full
