@@ -18,23 +18,23 @@ import pathlib
 import shutil
 import sys
 
+from mla_jax.training.curves import read_metrics
+
 LOSS_COLUMNS = (("loss", "loss"), ("diffusion_loss", "diffusion"), ("contrastive", "contrastive"),
                 ("grad_norm", "grad_norm"), ("lr", "lr"))
 
 
 def loss_rows(metrics: pathlib.Path) -> list:
-    rows = []
-    for n, line in enumerate(metrics.read_text().splitlines(), 1):
-        if not line.strip():
-            continue
-        try:
-            record = json.loads(line)
-        except json.JSONDecodeError as e:
-            raise SystemExit(f"{metrics}:{n}: not a JSON line ({e})")
-        if "step" not in record or "loss" not in record:
-            continue  # evaluation or other records
-        rows.append([record["step"]] + [f"{record[key]:.6g}" if key in record else "" for _, key in LOSS_COLUMNS])
-    return rows
+    """One row per logged training step (a resumed run's repeated steps keep their last value, as
+    the run's own ``curves.png`` reads them)."""
+    try:
+        curves = read_metrics(metrics)
+    except ValueError as e:
+        raise SystemExit(str(e))
+    by_step = {key: dict(zip(*curves[key])) for _, key in LOSS_COLUMNS if key in curves}
+    steps = by_step.get("loss", {})  # records without a loss (evaluations, others) are not rows
+    return [[int(step)] + [f"{by_step[key][step]:.6g}" if step in by_step.get(key, {}) else "" for _, key in LOSS_COLUMNS]
+            for step in steps]
 
 
 def success_row(step: str, report_path: pathlib.Path) -> list:
