@@ -99,22 +99,21 @@ def main(argv=None) -> int:
     print(f"warm-up {policy.warm_up():.1f} s (batch sizes {policy.buckets})", file=sys.stderr)
     request = policy.example_request()
     one = [policy.validate(request)]
-    times = []
-    for _ in range(20):
-        t = time.perf_counter()
-        policy.infer(one)
-        times.append(time.perf_counter() - t)
-    in_process_ms = statistics.median(times) * 1000
+
+    def median_call_ms(requests, repeats):
+        times = []
+        for _ in range(repeats):
+            t = time.perf_counter()
+            policy.infer(requests)
+            times.append(time.perf_counter() - t)
+        return statistics.median(times) * 1000
+
+    in_process_ms = median_call_ms(one, 20)
     print(json.dumps({"setting": "in-process ServedPolicy.infer, 1 request", "p50_ms": round(in_process_ms, 2)}))
     # The most batching can give: the policy's own cost per observation in one call of each size
     # (no server). Where it does not fall with the batch, coalescing requests cannot pay.
-    for size in sorted({b for b in policy.buckets if b <= 8} | {policy.max_batch}):
-        times = []
-        for _ in range(7):
-            t = time.perf_counter()
-            policy.infer(one * size)
-            times.append(time.perf_counter() - t)
-        per = statistics.median(times) * 1000 / size
+    for size in sorted(b for b in policy.buckets if b > 1 and (b <= 8 or b == policy.max_batch)):
+        per = median_call_ms(one * size, 7) / size
         print(json.dumps({"setting": f"in-process ServedPolicy.infer, batch {size}", "ms_per_observation": round(per, 2),
                           "speedup_over_batch_1": round(in_process_ms / per, 2)}))
 
