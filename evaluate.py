@@ -80,6 +80,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--ensemble", type=float, default=0.0, metavar="WEIGHT",
                    help="chunks: temporal ensembling, the previous chunk's weight in [0, 1) on the steps it "
                         "also predicted (0: off; 0.5 averages the two predictions)")
+    p.add_argument("--noise-scale", type=float, default=None, metavar="S",
+                   help="scale of the initial diffusion noise in [0, 1] (1: the trained sampler; 0: deterministic "
+                        "DDIM from zeros); default: the checkpoint's eval.noise_scale")
     p.add_argument("--execution", choices=rollout.EXECUTION_MODES, default=None,
                    help="'chunks' (per-step actions, k per call) or 'keyframes' (servo to each predicted keyframe); "
                         "default: 'keyframes' for checkpoints trained on keyframe actions, else 'chunks'")
@@ -111,6 +114,8 @@ def parse_args(argv=None) -> argparse.Namespace:
         p.error("--episodes and --batch must be >= 1")
     if not 0.0 <= args.ensemble < 1.0:
         p.error(f"--ensemble must be in [0, 1), got {args.ensemble}")
+    if args.noise_scale is not None and not 0.0 <= args.noise_scale <= 1.0:
+        p.error(f"--noise-scale must be in [0, 1], got {args.noise_scale}")
     if args.blind and not args.expert:
         p.error("--blind needs --expert (it selects a scripted expert's variant)")
     if args.expert and args.execution == "keyframes":
@@ -151,11 +156,13 @@ def controller_for(args, task, env, batch: int,
     execution = rollout.resolve_execution(args.execution, bundle.action_source)
     if execution == "chunks":
         return rollout.mla_policy_controller(bundle, env.instruction, batch, num_steps=steps,
-                                             execute_steps=args.execute_steps, ensemble=args.ensemble), execution
+                                             execute_steps=args.execute_steps, ensemble=args.ensemble,
+                                             noise_scale=args.noise_scale), execution
     if args.execute_steps not in (None, 1):
         print(f"note: --execute-steps {args.execute_steps} is ignored with keyframe execution "
               "(each call's first action is the next keyframe)", file=sys.stderr)
-    policy = rollout.mla_policy_controller(bundle, env.instruction, batch, num_steps=steps, execute_steps=1)
+    policy = rollout.mla_policy_controller(bundle, env.instruction, batch, num_steps=steps, execute_steps=1,
+                                           noise_scale=args.noise_scale)
     return rollout.keyframe_controller(policy, env, pos_tol=args.keyframe_pos_tol, rot_tol=args.keyframe_rot_tol,
                                        timeout=args.keyframe_timeout, strategy=args.keyframe_strategy), execution
 
@@ -266,7 +273,8 @@ def main(argv=None) -> int:
         "reset_keys": f"episodes of {args.demo_resets}" if args.demo_resets else "fresh (evaluation_keys)",
         # the execution overrides (None: the checkpoint's own settings)
         "overrides": {"ddim_steps": args.ddim_steps, "execute_steps": args.execute_steps,
-                      "execution": args.execution, "ensemble": args.ensemble, "no_ema": args.no_ema,
+                      "execution": args.execution, "ensemble": args.ensemble,
+                      "noise_scale": args.noise_scale, "no_ema": args.no_ema,
                       "timestep_spacing": args.timestep_spacing},
         "speed": speeds,
     }

@@ -27,6 +27,12 @@ EMA=${EMA:-0.999}  # the moving average of the weights that evaluation runs (0: 
 # Peak learning rate (warmup + cosine): an MLP denoiser on the privileged state went from 5 / 50
 # at 3e-4 to 23 / 50 at 1e-3 on the same batch and steps (README, "The training budget").
 LR=${LR:-1e-3}
+# The initial diffusion noise's scale the checkpoint records for sampling (config.eval.noise_scale;
+# evaluate.py --noise-scale overrides it): 0, deterministic DDIM from zeros, took lift_fragile's
+# 3k-step policy from 128 / 150 to 140 / 150 on the same fresh keys (README, "The full rung").
+# The rig's demonstrations come from a scripted expert, one action per state, so the samples'
+# spread is error; config.py keeps 1 (the paper's sampler) for multimodal human data.
+NOISE_SCALE=${NOISE_SCALE:-0}
 DEMOS=${DEMOS:-runs/ladder/demos}
 OUT=${OUT:-runs/ladder/${RUNG}_${TASK}}
 
@@ -45,7 +51,7 @@ common=(--config.workdir="$OUT/train" --config.steps="$STEPS" --config.batch_siz
         --config.model.action_horizon="$HORIZON" --config.model.prediction_type="$PREDICTION"
         --config.model.clip_sample="$([ "$PREDICTION" = epsilon ] && echo False || echo True)"
         --config.model.timestep_spacing="$SPACING" --config.optimizer.ema_decay="$EMA"
-        --config.optimizer.learning_rate="$LR")
+        --config.optimizer.learning_rate="$LR" --config.eval.noise_scale="$NOISE_SCALE")
 # (importing MuJoCo may print a notice first: the answer is the last line)
 arms=$(python -c "from mla_jax.sim.tasks import get_task; print(get_task('$TASK').num_arms)" 2>/dev/null | tail -n 1)
 case "$RUNG" in

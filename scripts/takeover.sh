@@ -9,6 +9,7 @@
 #    demonstrations and the takeovers together, and evaluates it as every rung is evaluated.
 # Pass the ladder settings the checkpoint trained with (RUNG, BATCH, POINT_POS, ...): they are
 # read by scripts/ladder.sh. Extra arguments go to train.py.
+# NOISE_SCALE: the policy's sampling noise scale while it drives (default: its checkpoint's).
 # PRIOR=a,b: earlier rounds' takeover datasets (their <root>/<name>/1.0.0 dirs) trained on along
 # with this round's (DAgger aggregates every round); each dataset, demonstrations included, is
 # drawn with equal weight.
@@ -32,7 +33,8 @@ done
 if [ ! -f "$takeovers/dataset_info.json" ]; then
   # shellcheck disable=SC2086
   python -m mla_jax.sim.takeover --checkpoint "$CKPT" --task "$TASK" --episodes "$EPISODES" \
-    --takeover $TAKEOVER --seed "${SEED:-2}" --out "$OUT/data" --statistics-out "$OUT/data/stats.json" --no-progress
+    --takeover $TAKEOVER --seed "${SEED:-2}" --out "$OUT/data" --statistics-out "$OUT/data/stats.json" --no-progress \
+    ${NOISE_SCALE:+--noise-scale "$NOISE_SCALE"}
 fi
 # Each earlier round is linked under a name of its own (the pipeline keys datasets by their
 # folder's name), with the checkpoint's statistics entry.

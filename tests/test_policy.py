@@ -148,6 +148,25 @@ def test_kv_cached_sampling_equals_recomputation(setup):
     np.testing.assert_array_equal(np.asarray(sample_actions(model, params, obs, rng, num_steps=4)), cached)
 
 
+def test_noise_scale_zero_makes_sampling_deterministic_and_one_is_the_default(setup):
+    cfg, model, params = setup["cfg"], setup["model"], setup["params"]
+    obs = _observation(cfg)
+    a, b = jax.random.key(7), jax.random.key(8)
+    np.testing.assert_array_equal(np.asarray(sample_actions(model, params, obs, a, noise_scale=1.0)),
+                                  np.asarray(sample_actions(model, params, obs, a)))
+    zero_a = np.asarray(sample_actions(model, params, obs, a, noise_scale=0.0))
+    np.testing.assert_array_equal(zero_a, np.asarray(sample_actions(model, params, obs, b, noise_scale=0.0)))
+    np.testing.assert_allclose(zero_a, np.asarray(sample_actions_uncached(model, params, obs, b, noise_scale=0.0)),
+                               atol=1e-4)
+    # in between, the draws still differ, by less than at full scale
+    half = [np.asarray(sample_actions(model, params, obs, k, noise_scale=0.5)) for k in (a, b)]
+    full = [np.asarray(sample_actions(model, params, obs, k)) for k in (a, b)]
+    assert 1e-4 < np.abs(half[0] - half[1]).max() < np.abs(full[0] - full[1]).max()
+    for bad in (-0.1, 1.5):
+        with pytest.raises(ValueError, match="noise_scale"):
+            sample_actions(model, params, obs, a, noise_scale=bad)
+
+
 @pytest.mark.parametrize("field, present", [
     ("image", "image_present"), ("point_cloud", "point_cloud_present"),
     ("tactile", "tactile_present"), ("state", "state_present")])

@@ -107,6 +107,18 @@ def test_hand_frame_policies_ask_for_the_fingertips_and_get_them(tmp_path):
     np.testing.assert_array_equal(rig.fingertip_pos, np.stack([tips, tips]))
 
 
+def test_the_checkpoints_noise_scale_is_served_and_can_be_overridden(tmp_path):
+    deterministic = ServedPolicy(_tiny_checkpoint(tmp_path, **{"eval.noise_scale": 0.0}), max_batch=1)
+    assert deterministic.noise_scale == 0.0
+    request = [deterministic.validate(deterministic.example_request())]
+    # the server's key advances every call: fresh noise, and none of it reaches the answer at scale 0
+    np.testing.assert_array_equal(deterministic.infer(request), deterministic.infer(request))
+    sampled = ServedPolicy(tmp_path, max_batch=1, noise_scale=1.0)
+    assert np.abs(sampled.infer(request) - sampled.infer(request)).max() > 1e-4
+    with pytest.raises(ValueError, match="noise_scale must be in"):
+        ServedPolicy(tmp_path, max_batch=1, noise_scale=2.0)
+
+
 def test_batched_inference_equals_one_at_a_time_in_range(policy):
     requests = [policy.validate(policy.example_request(seed=i)) for i in range(3)]
     out = policy.infer(requests)

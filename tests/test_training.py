@@ -101,6 +101,10 @@ def test_config_validation_names_the_key():
     c.loss.diffusion_repeats = 0
     with pytest.raises(ValueError, match="diffusion_repeats"):
         validate(c)
+    c.loss.diffusion_repeats = 1
+    c.eval.noise_scale = 1.5
+    with pytest.raises(ValueError, match=r"config.eval.noise_scale=1.5 must be in \[0, 1\]"):
+        validate(c)
     with pytest.raises(ValueError, match="stage"):
         default_config("finetune")
 
@@ -158,9 +162,12 @@ def test_ema_of_weights_resumes_and_is_what_inference_loads(tmp_path):
     assert not raw.ema
     for a, b in zip(jax.tree.leaves(raw.params["params"]), jax.tree.leaves(params["policy"])):
         np.testing.assert_allclose(a, b, rtol=1e-6)
-    # a run without the average keeps and saves none
-    plain = run(tiny_config("pretrain", tmp_path / "plain", steps=2))
-    assert plain["state"].ema_params is None and not checkpoints.load_policy_checkpoint(tmp_path / "plain").ema
+    assert loaded.noise_scale == 1.0  # the default sampler
+    # a run without the average keeps and saves none; the sampling noise scale it asks for is recorded
+    plain = run(tiny_config("pretrain", tmp_path / "plain", steps=2, **{"eval.noise_scale": 0.0}))
+    plain_loaded = checkpoints.load_policy_checkpoint(tmp_path / "plain")
+    assert plain["state"].ema_params is None and not plain_loaded.ema
+    assert plain_loaded.noise_scale == 0.0
     with pytest.raises(ValueError, match="ema_decay"):
         validate(tiny_config("pretrain", tmp_path / "bad", **{"optimizer.ema_decay": 1.0}))
 

@@ -25,6 +25,7 @@ class PolicyBundle:
     tokenizer: object  # mla_jax.tokenizers.TextTokenizer
     inputs: Optional[tuple] = None  # modalities it was trained on (None: all of config.modalities)
     execute_steps: int = 1  # actions of each predicted chunk executed before the next call
+    noise_scale: float = 1.0  # the initial diffusion noise's scale (model.policy.sample_actions)
     privileged_state: bool = False  # trained with the object poses appended to its state
     action_source: str = ""  # what its actions are: 'keyframe' | 'recorded' ('' unknown; see resolve_execution)
     dataset: str = ""  # whose normalization statistics it runs with ('' when the checkpoint has none)
@@ -89,6 +90,7 @@ def load_policy_bundle(checkpoint, *, dataset: str = "", task: str = "", ema: bo
         tokenizer=ckpt.tokenizer,
         inputs=ckpt.inputs,
         execute_steps=resolve_execute_steps(ckpt.execute_steps, ckpt.config.action_horizon),
+        noise_scale=ckpt.noise_scale,
         privileged_state=ckpt.privileged_state,
         action_source=ckpt.action_source,
         dataset=name,

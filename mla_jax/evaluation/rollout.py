@@ -181,7 +181,7 @@ def rig_to_model_observation(
 
 
 def policy_actions(model: MLAPolicy, bundle: PolicyBundle, params, rig: RigObservation, tokens: jax.Array,
-                   mask: jax.Array, key: jax.Array, num_steps: int) -> jax.Array:
+                   mask: jax.Array, key: jax.Array, num_steps: int, noise_scale=1.0) -> jax.Array:
     """The policy's predicted chunks for a batch of rig observations: f32[B, H, A*7] in the
     environment's units (unnormalized with the bundle's action bounds).
 
@@ -191,13 +191,13 @@ def policy_actions(model: MLAPolicy, bundle: PolicyBundle, params, rig: RigObser
     """
     obs = rig_to_model_observation(rig, tokens, mask, bundle.config, bundle.state_bounds, bundle.inputs,
                                    bundle.privileged_state)
-    normalized = sample_actions(model, params, obs, key, num_steps=num_steps)
+    normalized = sample_actions(model, params, obs, key, num_steps=num_steps, noise_scale=noise_scale)
     return normalized if bundle.action_bounds is None else unnormalize(normalized, bundle.action_bounds)
 
 
 def mla_policy_controller(bundle: PolicyBundle, instruction: str, batch_size: Optional[int] = None,
                           num_steps: int = 4, execute_steps: Optional[int] = None,
-                          ensemble: float = 0.0) -> Controller:
+                          ensemble: float = 0.0, noise_scale: Optional[float] = None) -> Controller:
     """The MLA policy as a Controller: tokenize once, then per call KV-cached DDIM -> the first
     ``execute_steps`` actions of the predicted chunk (default: the bundle's ``execute_steps``).
 
@@ -210,8 +210,11 @@ def mla_policy_controller(bundle: PolicyBundle, instruction: str, batch_size: Op
 
     The instruction's ids are broadcast to whatever batch the controller is called with;
     ``batch_size`` is accepted for symmetry with other controllers and not needed.
+    ``noise_scale``: the initial diffusion noise's scale (``policy.sample_actions``; default: the
+    bundle's, which its checkpoint recorded).
     """
     del batch_size
+    noise_scale = bundle.noise_scale if noise_scale is None else float(noise_scale)
     cfg = bundle.config
     k = resolve_execute_steps(execute_steps or bundle.execute_steps, cfg.action_horizon)
     if not 0.0 <= ensemble < 1.0:
@@ -232,7 +235,7 @@ def mla_policy_controller(bundle: PolicyBundle, instruction: str, batch_size: Op
         del states
         b = rig.image.shape[0]
         chunk = policy_actions(model, bundle, bundle.params, rig, jnp.broadcast_to(tokens, (b,) + tokens.shape[1:]),
-                               jnp.broadcast_to(mask, (b,) + mask.shape[1:]), keys, num_steps)
+                               jnp.broadcast_to(mask, (b,) + mask.shape[1:]), keys, num_steps, noise_scale)
         if not ensemble:
             return chunk[:, :k], carry
         return ensemble_chunks(chunk, *carry, k, ensemble)

@@ -487,28 +487,31 @@ class MLAPolicy(nn.Module):
 
 # ----------------------------------------------------------------------------------- sampling
 
-def _initial_noise(config: MLAConfig, rng: jax.Array, batch: int):
+def _initial_noise(config: MLAConfig, rng: jax.Array, batch: int, noise_scale):
     noise_rng, step_rng = diffusion.split_rng(rng, 2)
     x_T = diffusion.gaussian(noise_rng, (batch, config.action_horizon, config.action_dim), jnp.float32)
-    return x_T, step_rng
+    return x_T * noise_scale, step_rng
 
 
-def _check_sampling_args(model: MLAPolicy, observation: Observation, num_steps: int, method: str) -> None:
+def _check_sampling_args(model: MLAPolicy, observation: Observation, num_steps: int, method: str,
+                         noise_scale) -> None:
     if not isinstance(model, MLAPolicy):
         raise ValueError(f"model must be an MLAPolicy, got {type(model).__name__}")
     if method not in diffusion.SAMPLE_METHODS:
         raise ValueError(f"method must be one of {diffusion.SAMPLE_METHODS}, got {method!r}")
     if not isinstance(num_steps, int) or not 1 <= num_steps <= model.config.num_train_timesteps:
         raise ValueError(f"num_steps must be an int in [1, {model.config.num_train_timesteps}], got {num_steps!r}")
+    if isinstance(noise_scale, (int, float)) and not 0.0 <= noise_scale <= 1.0:
+        raise ValueError(f"noise_scale must be in [0, 1] (1: the trained sampler), got {noise_scale!r}")
     validate_observation(observation, model.config)
 
 
 @functools.partial(jax.jit, static_argnames=("model", "num_steps", "method"))
-def _sample_cached(model, params, observation, rng, num_steps, method):
+def _sample_cached(model, params, observation, rng, num_steps, method, noise_scale):
     cfg = model.config
     schedule = diffusion.make_schedule(cfg.num_train_timesteps, cfg.beta_schedule)
     cache, _ = model.apply(params, observation, method=MLAPolicy.encode_prefix)
-    x_T, step_rng = _initial_noise(cfg, rng, observation.image.shape[0])
+    x_T, step_rng = _initial_noise(cfg, rng, observation.image.shape[0], noise_scale)
 
     def denoise(x, t):
         return model.apply(params, cache, x, t, method=MLAPolicy.denoise_suffix)
@@ -518,10 +521,10 @@ def _sample_cached(model, params, observation, rng, num_steps, method):
 
 
 @functools.partial(jax.jit, static_argnames=("model", "num_steps", "method"))
-def _sample_uncached(model, params, observation, rng, num_steps, method):
+def _sample_uncached(model, params, observation, rng, num_steps, method, noise_scale):
     cfg = model.config
     schedule = diffusion.make_schedule(cfg.num_train_timesteps, cfg.beta_schedule)
-    x_T, step_rng = _initial_noise(cfg, rng, observation.image.shape[0])
+    x_T, step_rng = _initial_noise(cfg, rng, observation.image.shape[0], noise_scale)
 
     def denoise(x, t):
         return model.apply(params, observation, x, t).prediction
@@ -531,20 +534,25 @@ def _sample_uncached(model, params, observation, rng, num_steps, method):
 
 
 def sample_actions(model: MLAPolicy, params, observation: Observation, rng: jax.Array, num_steps: int = 4,
-                   method: str = "ddim") -> jax.Array:
+                   method: str = "ddim", noise_scale=1.0) -> jax.Array:
     """Normalized actions f32[B, H, D]: the prefix is encoded once into the KV cache, then each of the
     ``num_steps`` diffusion steps re-runs only ``[t][x x H]``. Initial noise comes from ``rng``: one
     key for the batch, or one per row (u32[B, 2]), which makes each row's actions independent of
-    the rest of the batch (the evaluator splits environments over devices this way)."""
-    _check_sampling_args(model, observation, num_steps, method)
-    return _sample_cached(model, params, observation, rng, num_steps, method)
+    the rest of the batch (the evaluator splits environments over devices this way).
+
+    ``noise_scale`` in [0, 1] multiplies the initial noise x_T (1: the trained sampler). A scripted
+    expert's action is one function of the state, so the spread of the samples around it is the
+    policy's error: a scale below 1 draws closer to the denoiser's mode, 0 makes DDIM
+    deterministic (the chunk the denoiser maps the all-zero start to)."""
+    _check_sampling_args(model, observation, num_steps, method, noise_scale)
+    return _sample_cached(model, params, observation, rng, num_steps, method, noise_scale)
 
 
 def sample_actions_uncached(model: MLAPolicy, params, observation: Observation, rng: jax.Array,
-                            num_steps: int = 4, method: str = "ddim") -> jax.Array:
+                            num_steps: int = 4, method: str = "ddim", noise_scale=1.0) -> jax.Array:
     """As :func:`sample_actions` but recomputing the full sequence every step (the reference)."""
-    _check_sampling_args(model, observation, num_steps, method)
-    return _sample_uncached(model, params, observation, rng, num_steps, method)
+    _check_sampling_args(model, observation, num_steps, method, noise_scale)
+    return _sample_uncached(model, params, observation, rng, num_steps, method, noise_scale)
 
 
 # ----------------------------------------------------------------------------------- init

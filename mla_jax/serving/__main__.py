@@ -25,6 +25,8 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="how long the first request of a batch waits for others to join")
     p.add_argument("--no-batching", action="store_true", help="run every request alone")
     p.add_argument("--ddim-steps", type=int, default=None, help="default: the checkpoint's")
+    p.add_argument("--noise-scale", type=float, default=None,
+                   help="the initial diffusion noise's scale in [0, 1] (default: the checkpoint's eval.noise_scale)")
     p.add_argument("--no-ema", action="store_true", help="serve the raw weights even if the run kept an average")
     p.add_argument("--seed", type=int, default=0, help="of the sampler's noise")
     p.add_argument("--no-warm-up", action="store_true", help="compile on the first request instead of at start")
@@ -44,7 +46,8 @@ def main(argv=None) -> int:
 
     enable_compile_cache()
     policy = ServedPolicy(args.checkpoint, dataset=args.dataset, max_batch=args.max_batch,
-                          num_steps=args.ddim_steps, seed=args.seed, ema=not args.no_ema)
+                          num_steps=args.ddim_steps, seed=args.seed, ema=not args.no_ema,
+                          noise_scale=args.noise_scale)
     if not args.no_warm_up:
         print(f"warm-up: compiled batch sizes {policy.buckets} in {policy.warm_up():.1f} s", file=sys.stderr, flush=True)
     server = PolicyServer(policy, host=args.host, port=args.port, max_wait_ms=args.max_wait_ms,

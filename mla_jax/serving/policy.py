@@ -85,12 +85,16 @@ class ServedPolicy:
     """
 
     def __init__(self, checkpoint, *, dataset: str = "", max_batch: int = 8, num_steps: Optional[int] = None,
-                 seed: int = 0, ema: bool = True):
+                 seed: int = 0, ema: bool = True, noise_scale: Optional[float] = None):
         from mla_jax.evaluation.bundle import load_policy_bundle
 
         self.checkpoint = pathlib.Path(checkpoint)
         self.bundle = load_policy_bundle(checkpoint, dataset=dataset, ema=ema)
         self.num_steps = int(num_steps or self.config.num_ddim_steps)
+        # the initial diffusion noise's scale (model.policy.sample_actions); default: the checkpoint's
+        self.noise_scale = self.bundle.noise_scale if noise_scale is None else float(noise_scale)
+        if not 0.0 <= self.noise_scale <= 1.0:
+            raise ValueError(f"noise_scale must be in [0, 1], got {noise_scale}")
         self.max_batch = int(max_batch)
         if self.max_batch < 1:
             raise ValueError(f"max_batch must be >= 1, got {max_batch}")
@@ -195,7 +199,8 @@ class ServedPolicy:
     # -- inference -----------------------------------------------------------------------------
 
     def _infer_batch(self, params, rig: RigObservation, tokens, mask, key):
-        return policy_actions(self._model, self.bundle, params, rig, tokens, mask, key, self.num_steps)
+        return policy_actions(self._model, self.bundle, params, rig, tokens, mask, key, self.num_steps,
+                              self.noise_scale)
 
     def _stack(self, requests: Sequence[dict], size: int) -> tuple[RigObservation, np.ndarray, np.ndarray]:
         padded = list(requests) + [requests[-1]] * (size - len(requests))

@@ -147,7 +147,8 @@ def write_shared_statistics(checkpoint, task_name: str, out_file) -> Path:
 def generate_takeover_demos(checkpoint, task_name: str, num_episodes: int, out_dir, *,
                             takeover_range: tuple[int, int] = (4, 60), batch_size: int = 16, seed: int = 0,
                             max_attempts: Optional[int] = None, overwrite: bool = False, progress: bool = True,
-                            ema: bool = True, execute_steps: Optional[int] = None) -> dict:
+                            ema: bool = True, execute_steps: Optional[int] = None,
+                            noise_scale: Optional[float] = None) -> dict:
     """Runs policy-then-expert episodes until ``num_episodes`` expert completions (or
     ``max_attempts`` episodes) and writes them. Returns a summary dict (``path``,
     ``num_episodes``, ``num_attempted``, ``num_failed``, ``num_policy_done``, ``seconds``)."""
@@ -178,7 +179,8 @@ def generate_takeover_demos(checkpoint, task_name: str, num_episodes: int, out_d
     if bundle.action_source == "keyframe":
         raise ConfigError(f"{checkpoint} predicts keyframes; takeover drives chunks of per-step actions "
                           "(a policy trained with data.action_source=recorded)")
-    policy = rollout.mla_policy_controller(bundle, env.instruction, batch_size, execute_steps=execute_steps)
+    policy = rollout.mla_policy_controller(bundle, env.instruction, batch_size, execute_steps=execute_steps,
+                                           noise_scale=noise_scale)
     expert = experts.make_expert(env)
     # the expert gets a whole episode's time after the latest takeover (it may start the task over)
     run = make_takeover_rollout(env, policy, expert, hi + task.episode_length)
@@ -241,6 +243,8 @@ def main(argv=None) -> int:
     parser.add_argument("--max-attempts", type=int, default=None, help="stop after this many episodes (default 3N + 2B)")
     parser.add_argument("--execute-steps", type=int, default=None, help="policy actions executed per call "
                         "(default: the checkpoint's)")
+    parser.add_argument("--noise-scale", type=float, default=None, help="the policy's initial diffusion noise "
+                        "scale in [0, 1] (default: the checkpoint's eval.noise_scale)")
     parser.add_argument("--statistics-out", type=Path, default=None,
                         help="also write a statistics file giving both datasets the checkpoint's normalization "
                              "(for --config.data.statistics_file)")
@@ -254,7 +258,8 @@ def main(argv=None) -> int:
     summary = generate_takeover_demos(
         args.checkpoint, args.task, args.episodes, args.out, takeover_range=tuple(args.takeover),
         batch_size=args.batch, seed=args.seed, max_attempts=args.max_attempts, overwrite=args.overwrite,
-        progress=not args.no_progress, ema=not args.no_ema, execute_steps=args.execute_steps)
+        progress=not args.no_progress, ema=not args.no_ema, execute_steps=args.execute_steps,
+        noise_scale=args.noise_scale)
     if args.statistics_out is not None:
         print(f"statistics: {write_shared_statistics(args.checkpoint, args.task, args.statistics_out)}")
     print(f"wrote {summary['num_episodes']} episodes to {summary['path']} ({summary['num_failed']} takeovers failed, "

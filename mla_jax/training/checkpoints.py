@@ -325,6 +325,8 @@ class PolicyCheckpoint:
     inputs: the modalities it was trained on (its config's ``inputs``), None when the meta
     records no training config; execute_steps: the actions of each predicted chunk to execute
     per policy call (its config's ``eval.execute_steps``; 0 when not recorded: half the horizon);
+    noise_scale: the initial diffusion noise's scale to sample with (``eval.noise_scale``; 1 when
+    not recorded);
     action_source: what its actions are, 'keyframe' (pose deltas to the next keyframe: evaluate
     it with keyframe execution) or 'recorded' (per-step actions: execute them as chunks), from its
     config's ``data.action_source`` or, when that is '' (each dataset's registry default), from
@@ -337,6 +339,7 @@ class PolicyCheckpoint:
     tokenizer: Any
     inputs: Optional[tuple]
     execute_steps: int = 0
+    noise_scale: float = 1.0
     privileged_state: bool = False  # its config's data.privileged_state (object poses in the state)
     action_source: str = ""  # 'keyframe' | 'recorded' | 'mixed' | '' (unknown)
     ema: bool = False  # the weights are the run's moving average
@@ -377,6 +380,7 @@ def load_policy_checkpoint(path, *, ema: bool = True) -> PolicyCheckpoint:
         tokenizer=deserialize_tokenizer(meta.get("tokenizer")),
         inputs=None if inputs is None else tuple(inputs),
         execute_steps=int((train_config.get("eval") or {}).get("execute_steps", 0)),
+        noise_scale=float((train_config.get("eval") or {}).get("noise_scale", 1.0)),
         privileged_state=bool((train_config.get("data") or {}).get("privileged_state", False)),
         action_source=resolve_action_source(train_config, sorted(statistics or {})),
         ema=use_ema,

@@ -160,6 +160,11 @@ def default_config(stage: str) -> ml_collections.ConfigDict:
     # each call predicts model.action_horizon actions and executes the first execute_steps of them.
     c.eval = ml_collections.ConfigDict()
     c.eval.execute_steps = 0  # 0: action_horizon // 2 (at least 1)
+    # the initial diffusion noise's scale when sampling actions (model.policy.sample_actions):
+    # 1 draws as trained (the paper's sampler: right for multimodal data, e.g. human teleoperation),
+    # 0 runs DDIM deterministically from zeros (the rig's scripts: a scripted expert's data has one
+    # action per state, and the samples' spread around it is error)
+    c.eval.noise_scale = 1.0
 
     c.mesh = ml_collections.ConfigDict()
     c.mesh.data = -1  # -1: all devices left after fsdp and tensor (as many as split the batch evenly)
@@ -237,5 +242,8 @@ def validate(config: ml_collections.ConfigDict) -> None:
     if h < 1 or not 0 <= k <= h:
         raise ConfigError(f"config.eval.execute_steps={k} must be in [0, config.model.action_horizon={h}] "
                          "(0: half the horizon)")
+    noise_scale = float(config.eval.get("noise_scale", 1.0))
+    if not 0.0 <= noise_scale <= 1.0:
+        raise ConfigError(f"config.eval.noise_scale={noise_scale!r} must be in [0, 1] (1: the trained sampler)")
     if config.model.dtype not in ("float32", "bfloat16"):
         raise ConfigError(f"config.model.dtype={config.model.dtype!r}; 'float32' or 'bfloat16'")
