@@ -73,7 +73,8 @@ def test_lift_fragile_expert_takes_over_a_held_box_without_letting_go():
     # policy; env 1 is taken over at reset
     out = jax.device_get(takeover.make_takeover_rollout(env, expert_controller(env), expert, steps)(
         keys, np.array([lifting, 0]), jax.random.PRNGKey(0)))
-    assert out["phase"][0, lifting] == names.index("squeeze")  # resumed in the grip, not from 'above'
+    # resumed in the grip, not from 'above', and lifting on: no settle in mid-air
+    assert out["phase"][0, lifting] == names.index("lift")
     after = out["action"][0, lifting:, 6]
     np.testing.assert_allclose(after, grip_held, atol=1e-6)  # the force rule is met: the same grip, never opened
     assert out["success"][0, -1] and out["success"][1, -1]

@@ -12,6 +12,7 @@ from mla_jax.sim.tasks._common import body_yaw
 
 GRIP_TARGET = 3.5  # newtons: firm enough to lift 80 g with friction 1.5, half the break force
 GRIP_RAMP = 0.025  # gripper command closed per control step while squeezing (1 mm of finger travel)
+RAISED = 0.005  # metres above its resting height: a box held this high is already being lifted
 
 
 def make_expert(env: RigEnv) -> Expert:
@@ -59,18 +60,23 @@ def make_expert(env: RigEnv) -> Expert:
         return action, advance(es, select(es.phase, exits), memory)
 
     def resume(sim: SimState) -> ExpertState:
-        """A box pinched between the pads is kept in the grip the hand holds it with: 'squeeze'
-        from the gripper's current command (it closes on until the force rule is met, or holds
-        at once if it is), then settle and lift wherever the box is; anything else starts from
-        'above' (which opens the hand). Opening a good grip would teach a policy to let go
-        where the demonstrations hold on."""
+        """A box pinched between the pads is kept in the grip the hand holds it with. Raised off
+        the table with the force rule met, it is lifted on at once ('lift'); otherwise 'squeeze'
+        from the gripper's current command (it closes on until the force rule is met), then
+        settle and lift. Anything else starts from 'above' (which opens the hand). Opening a
+        good grip would teach a policy to let go where the demonstrations hold on, and a settle
+        in mid-air would teach it to stop there: the pause looks the same from its first step to
+        its last, so a policy that learns it cannot tell when to go on."""
         d = sim.data
         _, rpy = tcp(sim, arm)
-        held = pinched(sim, arm, d.xpos[body])  # the box's centre between the pads
+        box = d.xpos[body]
+        held = pinched(sim, arm, box)  # the box's centre between the pads
+        grip_force = jnp.maximum(sim.tactile[0, 0], sim.tactile[0, 6])
+        lifting = (box[2] > task_mod.OBJECT_HALF[2] + RAISED) & (grip_force >= GRIP_TARGET)
         command = d.ctrl[arm.gripper_actuator_id] / FINGER_RANGE  # the gripper command in [0, 1] last applied
         start = initial_expert_state()
         memory = start.memory.at[0].set(jnp.where(held, rpy[2], 0.0)).at[1].set(jnp.where(held, command, 0.0))
-        return ExpertState(phase=jnp.where(held, names.index("squeeze"), 0).astype(jnp.int32), timer=start.timer,
-                           memory=memory)
+        phase = jnp.where(held, jnp.where(lifting, names.index("lift"), names.index("squeeze")), 0)
+        return ExpertState(phase=phase.astype(jnp.int32), timer=start.timer, memory=memory)
 
     return Expert(act=act, num_phases=len(names), phase_names=names, resume=resume)
