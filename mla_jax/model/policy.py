@@ -493,6 +493,13 @@ def _initial_noise(config: MLAConfig, rng: jax.Array, batch: int, noise_scale):
     return x_T * noise_scale, step_rng
 
 
+def check_noise_scale(noise_scale) -> None:
+    """Raises ValueError unless a concrete ``noise_scale`` (``sample_actions``) lies in [0, 1];
+    a traced one is the caller's to check."""
+    if not isinstance(noise_scale, jax.core.Tracer) and not 0.0 <= float(noise_scale) <= 1.0:
+        raise ValueError(f"noise_scale must be in [0, 1] (1: the trained sampler), got {noise_scale!r}")
+
+
 def _check_sampling_args(model: MLAPolicy, observation: Observation, num_steps: int, method: str,
                          noise_scale) -> None:
     if not isinstance(model, MLAPolicy):
@@ -501,8 +508,7 @@ def _check_sampling_args(model: MLAPolicy, observation: Observation, num_steps: 
         raise ValueError(f"method must be one of {diffusion.SAMPLE_METHODS}, got {method!r}")
     if not isinstance(num_steps, int) or not 1 <= num_steps <= model.config.num_train_timesteps:
         raise ValueError(f"num_steps must be an int in [1, {model.config.num_train_timesteps}], got {num_steps!r}")
-    if isinstance(noise_scale, (int, float)) and not 0.0 <= noise_scale <= 1.0:
-        raise ValueError(f"noise_scale must be in [0, 1] (1: the trained sampler), got {noise_scale!r}")
+    check_noise_scale(noise_scale)
     validate_observation(observation, model.config)
 
 

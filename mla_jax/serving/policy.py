@@ -42,7 +42,7 @@ import numpy as np
 
 from mla_jax.errors import UserError
 from mla_jax.evaluation.rollout import policy_actions
-from mla_jax.model.policy import MLAPolicy
+from mla_jax.model.policy import MLAPolicy, check_noise_scale
 from mla_jax.sim.env import RigObservation
 from mla_jax.types import STATE_DIM_PER_ARM, TACTILE_DIM_PER_ARM
 
@@ -93,8 +93,7 @@ class ServedPolicy:
         self.num_steps = int(num_steps or self.config.num_ddim_steps)
         # the initial diffusion noise's scale (model.policy.sample_actions); default: the checkpoint's
         self.noise_scale = self.bundle.noise_scale if noise_scale is None else float(noise_scale)
-        if not 0.0 <= self.noise_scale <= 1.0:
-            raise ValueError(f"noise_scale must be in [0, 1], got {noise_scale}")
+        check_noise_scale(self.noise_scale)  # at start-up, not at the first request's trace
         self.max_batch = int(max_batch)
         if self.max_batch < 1:
             raise ValueError(f"max_batch must be >= 1, got {max_batch}")
