@@ -76,7 +76,9 @@ def make_expert(env: RigEnv, *, blind: bool = False) -> Expert:
             press_z = pos[2] - step
             pressed = force >= task_mod.HIDDEN_PRESS_BAND[0] + PRESS_MARGIN
         else:
-            press_z = pos[2] - (0.002 + 0.0005 * es.timer.astype(jnp.float32))  # a ramp until the press event
+            # a ramp until the press event; a steeper one (2 mm + 0.5 mm a step) twisted a stamp
+            # held off its handle's centre out of the grip (bench/bench_grasp_tolerance.py)
+            press_z = pos[2] - (0.001 + 0.0003 * es.timer.astype(jnp.float32))
             pressed = sim.info["pressed"]
         hold = pos
         targets = jnp.stack(
