@@ -13,9 +13,9 @@
 # fresh keys at the 3k-step checkpoint (sft/train/checkpoints/3000, 52 min) and 37 / 50 and
 # 82 / 100 at the end (64 min), with the paper's sampler; sampled deterministically (what the
 # ladder's checkpoints now record, NOISE_SCALE=0) 46 / 50 and 94 / 100 at 3k. One takeover round
-# after the end lowered it (24 / 50, with the expert's earlier resume rule). On press_stamp the
-# same recipe reaches 8 / 50 at 2k steps and 2 / 50 at 4k, and ROUNDS=1 takes that to 11 / 50;
-# three rounds took a 17 / 50 policy (12k steps) to 34 / 50. See "The full rung" in the README
+# after the end lowered it (24 / 50, with the expert's earlier resume rule). On press_stamp
+# (TASK=press_stamp ROUNDS=1) it reaches 31 / 50 at 2k steps, 22 / 50 at 4k, and the takeover
+# round takes that to 39 / 50 in about 100 minutes in all. See "The full rung" in the README
 # for what each choice was measured against.
 set -euo pipefail
 cd "$(dirname "$0")/.."
