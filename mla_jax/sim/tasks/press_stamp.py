@@ -40,7 +40,7 @@ PRESS_THRESHOLD = 8.0  # newtons between the stamp face and the paper
 LIFT_HEIGHT = 0.03  # metres
 STAMP_BASE_HALF = (0.025, 0.025, 0.01)
 # The handle is sized for a grasp as forgiving as lift_fragile's box: the open pads clear the knob by
-# 18 mm a side and cover its 4 cm depth. The first stamp (a 4.4 x 2.4 cm handle under a 6 cm knob)
+# 18 mm a side, and the handle's 4 cm depth is over twice the pads' 1.8 cm width. The first stamp (a 4.4 x 2.4 cm handle under a 6 cm knob)
 # let the expert's grasp miss by at most 8 mm across and 6 mm along the pinch, half lift_fragile's
 # margins, and the policies trained on it mostly never lifted it.
 STAMP_HANDLE_HALF = (0.018, 0.02, 0.025)  # pinched across its x extent
