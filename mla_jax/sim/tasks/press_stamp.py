@@ -2,7 +2,7 @@
 threshold, then lift it off.
 
 Scene: a stamp (a 5 x 5 x 2 cm base with a 3.6 x 4 x 5 cm box handle, pinched across its 3.6 cm, under a
-4.8 cm knob; its body origin is at the centre of its printing face) and a free 10 x 10 cm sheet of paper, on opposite sides of
+4.2 cm knob; its body origin is at the centre of its printing face) and a free 10 x 10 cm sheet of paper, on opposite sides of
 the workspace centre line (which side is random), both at random positions and headings.
 
 Events (``info``): ``press_force`` is the current stamp-face/paper normal force (N);
@@ -40,11 +40,13 @@ PRESS_THRESHOLD = 8.0  # newtons between the stamp face and the paper
 LIFT_HEIGHT = 0.03  # metres
 STAMP_BASE_HALF = (0.025, 0.025, 0.01)
 # The handle is sized for a grasp as forgiving as lift_fragile's box: the open pads clear the knob by
-# 18 mm a side, and the handle's 4 cm depth is over twice the pads' 1.8 cm width. The first stamp (a 4.4 x 2.4 cm handle under a 6 cm knob)
+# 21 mm a side, and the handle's 4 cm depth is over twice the pads' 1.8 cm width. The first stamp (a 4.4 x 2.4 cm handle under a 6 cm knob)
 # let the expert's grasp miss by at most 8 mm across and 6 mm along the pinch, half lift_fragile's
-# margins, and the policies trained on it mostly never lifted it.
+# margins, and the policies trained on it mostly never lifted it. A 4.8 cm knob (6 mm of overhang a
+# side) still failed 16 mm across 7 / 8 times (``bench/bench_grasp_tolerance.py``): a pad landing on
+# the overhang tipped the stamp; with 3 mm of overhang the grasp holds 16 mm across 7 / 8 times.
 STAMP_HANDLE_HALF = (0.018, 0.02, 0.025)  # pinched across its x extent
-STAMP_CAP_HALF = (0.024, 0.02, 0.006)  # a knob on the handle: it rests on the pads, so a held stamp cannot slide down
+STAMP_CAP_HALF = (0.021, 0.02, 0.006)  # a knob on the handle: it rests on the pads, so a held stamp cannot slide down
 GRASP_HEIGHT = 0.057  # handle point the fingers close on (pad tops 3 mm under the knob), above the stamp face
 PAPER_HALF = (0.05, 0.05, 0.001)
 STAMP_X = (0.42, 0.55)
