@@ -74,6 +74,8 @@ class RigEnv:
 
     ``wrist_camera`` adds (True) or drops (False) the camera on arm 0's hand whatever the task
     says (None: the task's ``wrist_camera``); a policy that reads ``wrist_image`` needs it on.
+    ``physics``: the solver settings (default: ``PhysicsSpec()`` with the task's
+    ``max_contact_points``, when it declares one).
     """
 
     def __init__(
@@ -81,7 +83,7 @@ class RigEnv:
         task: Task,
         *,
         control_dt: float = 0.1,
-        physics: PhysicsSpec = PhysicsSpec(),
+        physics: Optional[PhysicsSpec] = None,
         num_points: int = 1024,
         tactile_noise_std: float = 0.0,
         tactile_window: int = 4,
@@ -91,6 +93,8 @@ class RigEnv:
         for attr in ("name", "num_arms", "instruction", "episode_length", "objects", "init"):
             if not hasattr(task, attr):
                 raise TypeError(f"task {task!r} lacks {attr!r} (see mla_jax.sim.task_api.Task)")
+        if physics is None:  # the task's own contact cap, if it declares one (see Task)
+            physics = PhysicsSpec(max_contact_points=getattr(task, "max_contact_points", None))
         substeps = round(control_dt / physics.timestep)
         if substeps < 1 or abs(substeps * physics.timestep - control_dt) > 1e-9:
             raise ValueError(

@@ -46,7 +46,10 @@ class Task(Protocol):
     ``CameraSpec()``), ``wrist_camera: bool`` (False), ``extra_xml: str`` (""; sensors,
     equalities or contact excludes added to the model), ``physics(model, info) -> dict`` (none:
     every episode steps the scene's model; see ``RigEnv.episode_model``: hidden per-episode
-    physical parameters, sampled in ``init`` into ``info`` and kept there by ``update_info``).
+    physical parameters, sampled in ``init`` into ``info`` and kept there by ``update_info``),
+    ``max_contact_points: int`` (none: MJX solves every contact its collision functions can
+    emit; a cap keeps the deepest that many per step, see ``mla_jax.sim.scene.PhysicsSpec``:
+    for scenes with many candidate pairs of which few ever touch at once; MuJoCo C ignores it).
     """
 
     name: str

@@ -12,6 +12,13 @@ from mla_jax.sim.tasks._common import body_yaw
 
 CARRY_Z = 0.17  # tcp height while carrying (metres)
 HELD_HEIGHT = 0.01  # the stamp's origin this far above the table (metres): it is off the table
+# 'close' ends once both pads read GRIP_FORCE (the closed gripper squeezes the handle with ~6 N
+# within two or three steps) and at least CLOSE_MIN_STEPS have passed, or after CLOSE_MAX_STEPS
+# (a grasp that closed on nothing is lifted too). A fixed 9-step close held the hand still for
+# ~6 steps after the grip had settled: every frame of that pause looks the same, so the policies
+# trained on it could not tell when to lift and 19-32 of 50 stalled with the handle held.
+GRIP_FORCE = 4.0  # newtons on each pad
+CLOSE_MIN_STEPS, CLOSE_MAX_STEPS = 2, 8
 
 # press_stamp_hidden: the spring's stiffness is one of 8x (``HIDDEN_SPRING_STIFFNESS``). The touch
 # expert presses in steps that shrink as the force read from its pads nears PRESS_TARGET, with
@@ -35,6 +42,7 @@ BLIND_COMPRESSION = (PRESS_TARGET - task_mod.SPRING_PRELOAD - FACE_WEIGHT) / NOM
 BLIND_REACHED = 0.0015
 BLIND_HOLD = 3
 BLIND_TIMEOUT = 15
+BLIND_CLOSE_STEPS = 3
 
 
 def make_expert(env: RigEnv, *, blind: bool = False) -> Expert:
@@ -60,6 +68,11 @@ def make_expert(env: RigEnv, *, blind: bool = False) -> Expert:
         stamp = d.xpos[stamp_id]
         grasp = stamp + d.xmat[stamp_id].reshape(3, 3)[:, 2] * task_mod.GRASP_HEIGHT
         yaw = wrap_half(body_yaw(d, stamp_id))
+        # the touch-blind twin closes for the steps the touch expert's grip takes to settle
+        if blind:
+            gripped = es.timer >= BLIND_CLOSE_STEPS
+        else:
+            gripped = jnp.minimum(sim.tactile[0, 0], sim.tactile[0, 6]) >= GRIP_FORCE
         paper = d.xpos[paper_id]
         paper_top = paper[2] + task_mod.PAPER_HALF[2]
         offset = pos - stamp  # stamp's place in the hand, once held
@@ -105,7 +118,7 @@ def make_expert(env: RigEnv, *, blind: bool = False) -> Expert:
             [
                 (err < 0.01) & yaw_ok,
                 err < 0.004,
-                es.timer >= 8,
+                (gripped & (es.timer >= CLOSE_MIN_STEPS)) | (es.timer >= CLOSE_MAX_STEPS),
                 jnp.abs(pos[2] - CARRY_Z) < 0.01,
                 err < 0.006,
                 err < 0.004,
