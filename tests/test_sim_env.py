@@ -187,3 +187,21 @@ def test_wrist_camera_switch_overrides_the_task():
     assert with_wrist.mj_model.cam(with_wrist.scene.camera_ids[1]).name == "arm0_wrist"
     assert len(make_env(FreeTask(wrist_camera=True), wrist_camera=False).scene.cameras) == 1
     assert len(make_env(FreeTask(wrist_camera=True)).scene.cameras) == 2  # None: the task's choice
+
+
+def test_a_task_contact_cap_sizes_mjx_contacts_and_explicit_physics_overrides_it():
+    from mujoco import mjx
+
+    from mla_jax.sim.scene import PhysicsSpec
+
+    def contacts(env):  # MJX's fixed contact layout: one row per contact its collision functions may emit
+        d = mjx.make_data(env.mjx_model)
+        return (d._impl.contact if hasattr(d, "_impl") else d.contact).dist.shape[0]
+
+    two_cubes = [CUBE, ObjectSpec("cube2", CUBE.geoms, pos=(0.5, 0.1, 0.02))]
+    free = contacts(make_env(FreeTask(two_cubes)))
+    capped_task = FreeTask(two_cubes)
+    capped_task.max_contact_points = 6
+    capped = make_env(capped_task)
+    assert capped.scene.physics.max_contact_points == 6 and 6 == contacts(capped) < free
+    assert contacts(make_env(capped_task, physics=PhysicsSpec())) == free  # an explicit spec wins

@@ -71,6 +71,9 @@ class BimanualLift(BoundTask):
     instruction = "lift the long box with both hands and keep it level"
     episode_length = 40
     camera = CAMERA
+    # the 48 deepest of 120 candidate contacts; at most 32 touch at once in the expert's episodes
+    # (keys 0..99; 100 / 100 succeed capped), and a control step costs 1.4x less
+    max_contact_points = 48
 
     def __init__(self):
         wood = (0.62, 0.45, 0.25, 1)

@@ -134,6 +134,10 @@ class PlaceDishRack(BoundTask):
     instruction = "put the plate upright in the dish rack"
     episode_length = 90
     camera = CAMERA
+    # MJX solves the 32 deepest of the 66 contacts its collision functions emit; the expert's
+    # episodes never have more than 24 touching at once (keys 0..99; 100 / 100 succeed capped),
+    # and a control step costs 1.2x less
+    max_contact_points = 32
 
     def __init__(self):
         self.objects = objects_xml()
