@@ -79,6 +79,10 @@ class PressStamp(BoundTask):
     episode_length = 110
     camera = CAMERA
     press_threshold = PRESS_THRESHOLD
+    # MJX solves the 24 deepest of the 68 contacts its collision functions emit (15 box pairs): the
+    # expert's episodes never touch more than 22 at once (20 with the sprung face; keys 0..99, where
+    # the experts succeed 100 / 100 capped), and a control step costs 1.4x less
+    max_contact_points = 24
 
     def __init__(self, hidden_physics: bool = False):
         self.hidden_physics = hidden_physics
