@@ -14,8 +14,9 @@
 # 82 / 100 at the end (64 min), with the paper's sampler; sampled deterministically (what the
 # ladder's checkpoints now record, NOISE_SCALE=0) 46 / 50 and 94 / 100 at 3k. One takeover round
 # after the end lowered it (24 / 50, with the expert's earlier resume rule). On press_stamp
-# (TASK=press_stamp ROUNDS=1) it reaches 31 / 50 at 2k steps, 22 / 50 at 4k, and the takeover
-# round takes that to 39 / 50 in about 100 minutes in all. See "The full rung" in the README
+# (TASK=press_stamp ROUNDS=1) it reaches 26 / 50 at 2k steps, 30 / 50 at 4k, and the takeover
+# round takes that to 38 / 50 (40 / 50 with the task's contact cap) and 78 / 100 on other keys,
+# in 61 minutes in all. See "The full rung" in the README
 # for what each choice was measured against.
 set -euo pipefail
 cd "$(dirname "$0")/.."
