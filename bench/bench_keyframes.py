@@ -11,7 +11,9 @@ task and rule: precision, recall, keyframes and phase changes per episode.
                                     [--write-fixture tests/data/expert_episodes.npz]
 
 ``--write-fixture`` stores the first episode of every task (state, tactile, action, arm joint
-velocities, phase; reset key ``PRNGKey(seed)``) for tests/test_data_keyframes.py.
+velocities, phase; reset key ``PRNGKey(seed)``) for tests/test_data_keyframes.py. Record it as the
+test suite runs the experts, on one device (``MLA_JAX_ENV_DEVICES=1``): split over two, contact
+amplifies float rounding past the slow test's 1e-4 comparison.
 Note: PerAct's rule fires about every ``stop_buffer + 1`` = 5 frames on the rig, so with a
 +-2 frame tolerance its recall is near 1 by construction; compare precision and counts.
 """

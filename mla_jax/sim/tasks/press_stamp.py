@@ -79,10 +79,10 @@ class PressStamp(BoundTask):
     episode_length = 110
     camera = CAMERA
     press_threshold = PRESS_THRESHOLD
-    # MJX solves the 24 deepest of the 68 contacts its collision functions emit (15 box pairs): the
-    # expert's episodes never touch more than 22 at once (20 with the sprung face; keys 0..99, where
-    # the experts succeed 100 / 100 capped), and a control step costs 1.4x less
-    max_contact_points = 24
+    # No contact cap (``Task.max_contact_points``): the 24 deepest of its 68 candidate contacts cover
+    # the most its expert touches at once (22) and make a control step 1.4x cheaper, but under that
+    # cap one expert episode of the keyframe fixture's four (key 1001) fails when the batch runs on
+    # one device and succeeds on two: the cap's choice among near-equal contacts is not stable.
 
     def __init__(self, hidden_physics: bool = False):
         self.hidden_physics = hidden_physics
