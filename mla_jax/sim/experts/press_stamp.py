@@ -16,7 +16,7 @@ HELD_HEIGHT = 0.01  # the stamp's origin this far above the table (metres): it i
 # within two or three steps) and at least CLOSE_MIN_STEPS have passed, or after CLOSE_MAX_STEPS
 # (a grasp that closed on nothing is lifted too). A fixed 9-step close held the hand still for
 # ~6 steps after the grip had settled: every frame of that pause looks the same, so the policies
-# trained on it could not tell when to lift and 19-32 of 50 stalled with the handle held.
+# trained on it could not tell when to lift: 19-32 of 50 never lifted it, holding the gripped handle still.
 GRIP_FORCE = 4.0  # newtons on each pad
 CLOSE_MIN_STEPS, CLOSE_MAX_STEPS = 2, 8
 
