@@ -196,7 +196,7 @@ def test_a_task_contact_cap_sizes_mjx_contacts_and_explicit_physics_overrides_it
 
     def contacts(env):  # MJX's fixed contact layout: one row per contact its collision functions may emit
         d = mjx.make_data(env.mjx_model)
-        return (d._impl.contact if hasattr(d, "_impl") else d.contact).dist.shape[0]
+        return d._impl.contact.dist.shape[0]  # as mla_jax.sim.tactile reads MJX contacts
 
     two_cubes = [CUBE, ObjectSpec("cube2", CUBE.geoms, pos=(0.5, 0.1, 0.02))]
     free = contacts(make_env(FreeTask(two_cubes)))
