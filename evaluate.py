@@ -213,7 +213,9 @@ def evaluate_task(args, name: str, out_dir: pathlib.Path) -> tuple[report_lib.Ta
         if i == 0 and args.videos > 0:
             for e in range(min(args.videos, take)):
                 qpos, tactile, actions = (np.asarray(x[e]) for x in (outcome.qpos, outcome.tactile, outcome.actions))
-                frames = video.episode_video_frames(video.render_view(env, qpos, args.video_size), tactile, actions)
+                info = {k: np.asarray(v[e]) for k, v in outcome.info.items()}
+                frames = video.episode_video_frames(video.render_view(env, qpos, args.video_size, info), tactile,
+                                                    actions)
                 videos.append(video.write_video(out_dir / "videos" / f"{name}_{e:02d}.gif", frames))
                 # the same episode for the viewer (python -m mla_jax.viz OUT --episode e)
                 viz.save_evaluation_episode(out_dir / viz.EPISODES_DIR / f"{name}_{e:02d}.npz", name, qpos,

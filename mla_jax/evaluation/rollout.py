@@ -102,6 +102,9 @@ class EpisodeOutcome:
     qpos: Optional[jax.Array] = None  # f32[B, T, nq] the simulation's positions before each step
     tactile: Optional[jax.Array] = None  # f32[B, T, A, 12] the tactile features before each step
     actions: Optional[jax.Array] = None  # f32[B, T, A*7] the controller's action at each step (the rig clips it)
+    # the task's events before each step, {name: [B, T, ...]}: the episode's model of each frame
+    # (``RigEnv.episode_model``: a press_stamp print, a probe's colours) for the videos
+    info: Optional[dict] = None
 
 
 def _resize_intrinsics(k: jax.Array, from_hw: tuple[int, int], to_hw: tuple[int, int]) -> jax.Array:
@@ -298,8 +301,8 @@ def evaluation_keys(seed: int, task_name: str, batch_index: int, batch: int) -> 
 
 def make_control_step(env: RigEnv, horizon: int, *, record: bool = False):
     """One batched control step for ``lax.scan``: ``(states, (action f32[B, D], t)) -> (states, outs)``
-    with outs = (success bool[B], progress f32[B]) after the step, plus (qpos, tactile) before it
-    and the action when ``record``. Steps at ``t >= horizon`` leave the states unchanged (a chunk
+    with outs = (success bool[B], progress f32[B]) after the step, plus (qpos, tactile) before it,
+    the action and the task's info before it when ``record``. Steps at ``t >= horizon`` leave the states unchanged (a chunk
     may overrun)."""
     step_all = jax.vmap(env.step)
 
@@ -308,7 +311,7 @@ def make_control_step(env: RigEnv, horizon: int, *, record: bool = False):
         nxt = jax.lax.cond(t < horizon, lambda s: step_all(s, action), lambda s: s, states)
         out = (jax.vmap(env.success)(nxt), jax.vmap(env.progress)(nxt))
         if record:
-            out = out + (states.data.qpos, states.tactile, action)
+            out = out + (states.data.qpos, states.tactile, action, states.info)
         return nxt, out
 
     return control_step
@@ -328,8 +331,8 @@ def make_fused_evaluation(env: RigEnv, controller: Controller, num_steps: Option
 
     An outer scan over policy calls (one render + one ``act`` each) runs an inner scan over the
     call's k control steps; steps past the episode's horizon (when k does not divide it) leave
-    the state unchanged. With ``record`` each step's positions, tactile features and action are
-    kept for the videos (rendered afterwards, for the episodes shown only).
+    the state unchanged. With ``record`` each step's positions, tactile features, action and task
+    info are kept for the videos (rendered afterwards, for the episodes shown only).
 
     The environments are split over ``devices`` (default: the host's CPU devices, see
     :mod:`mla_jax.sim.batching`); ``policy_key`` is split into one key per environment first and
@@ -354,8 +357,9 @@ def make_fused_evaluation(env: RigEnv, controller: Controller, num_steps: Option
         carry0 = (states, controller.init(keys.shape[0]), env_keys)
         (final, _, _), outs = jax.lax.scan(call, carry0, jnp.arange(calls))
         # [calls, k, B, ...] -> [B, horizon, ...]
-        per_step = [jnp.swapaxes(x.reshape((calls * k,) + x.shape[2:])[:horizon], 0, 1) for x in outs]
-        recorded = dict(zip(("qpos", "tactile", "actions"), per_step[2:]))
+        per_step = [jax.tree_util.tree_map(lambda x: jnp.swapaxes(x.reshape((calls * k,) + x.shape[2:])[:horizon], 0, 1), o)
+                    for o in outs]
+        recorded = dict(zip(("qpos", "tactile", "actions", "info"), per_step[2:]))
         return EpisodeOutcome(
             success=jax.vmap(env.success)(final),
             progress=jax.vmap(env.progress)(final),

@@ -90,9 +90,10 @@ def _view_camera(env, size: int):
     return dataclasses.replace(cam, height=size, width=max(1, round(size * cam.width / cam.height)))
 
 
-def _posed(env, q: jax.Array) -> mjx.Data:
-    """The simulation data of positions ``q`` (kinematics and cameras; no dynamics)."""
-    m = env.mjx_model
+def _posed(env, q: jax.Array, m: mjx.Model | None = None) -> mjx.Data:
+    """The simulation data of positions ``q`` in model ``m`` (default: the scene's): kinematics
+    and cameras, no dynamics."""
+    m = env.mjx_model if m is None else m
     return mjx.camlight(m, mjx.kinematics(m, mjx.make_data(m).replace(qpos=q)))
 
 
@@ -100,16 +101,29 @@ def _to_uint8(rgb: jax.Array) -> jax.Array:
     return jnp.round(jnp.clip(rgb, 0.0, 1.0) * 255.0).astype(jnp.uint8)  # as RigEnv.observe
 
 
-def render_view(env, qpos: np.ndarray, size: int = VIEW_SIZE) -> np.ndarray:
+def render_view(env, qpos: np.ndarray, size: int = VIEW_SIZE, info: dict | None = None) -> np.ndarray:
     """Renders ``env``'s main camera at ``size`` pixels high for each of ``qpos: f32[T, nq]``
     (the positions an evaluation recorded, ``EpisodeOutcome.qpos``) -> ``uint8[T, size, W, 3]``,
     W keeping the camera's aspect. The camera's pose and field of view are the policy's; only
-    the resolution differs.
+    the resolution differs. ``info`` ({name: [T, ...]}, ``EpisodeOutcome.info``): the task's
+    events of each frame, which give its episode model (``RigEnv.episode_model``: what the
+    policy's camera saw of a press_stamp print or a probe's colours); without it the scene's.
     """
     qpos = _positions(env, qpos)
-    view, m, cam_id = _view_camera(env, size), env.mjx_model, env.scene.camera_ids[0]
-    frame = jax.jit(lambda q: _to_uint8(camera_lib.render(m, _posed(env, q), view, cam_id)[0]))
-    return np.stack([np.asarray(frame(q)) for q in qpos])
+    view, cam_id = _view_camera(env, size), env.scene.camera_ids[0]
+    if info is None:
+        frame = jax.jit(lambda q: _to_uint8(camera_lib.render(env.mjx_model, _posed(env, q), view, cam_id)[0]))
+        return np.stack([np.asarray(frame(q)) for q in qpos])
+    lengths = {k: np.shape(v)[0] for k, v in info.items()}
+    if any(n != qpos.shape[0] for n in lengths.values()):
+        raise ValueError(f"info must hold one entry per frame ({qpos.shape[0]}), got lengths {lengths}")
+
+    @jax.jit
+    def frame(q, i):
+        m = env.episode_model(i)
+        return _to_uint8(camera_lib.render(m, _posed(env, q, m), view, cam_id)[0])
+
+    return np.stack([np.asarray(frame(q, jax.tree_util.tree_map(lambda x: x[t], info))) for t, q in enumerate(qpos)])
 
 
 def render_observations(env, qpos: np.ndarray, size: int = VIEW_SIZE) -> tuple:
