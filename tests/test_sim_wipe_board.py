@@ -229,7 +229,41 @@ def test_hidden_variant_keeps_the_scene_and_draws_a_felt_stiffness_per_key(rig, 
     # log-uniform: the log's spread is that of a uniform over [log lo, log hi] (std = width / sqrt(12))
     assert np.std(logs) == pytest.approx(np.log(hi / lo) / np.sqrt(12), rel=0.2)
     assert float(hidden.init(jax.random.PRNGKey(3), hmodel, hscene).info["felt_stiffness"]) == ks[3]
-    assert task.physics(model, a.info) == {}  # the nominal task's model is the scene's
+    assert set(task.physics(model, a.info)) == {"geom_rgba"}  # the nominal task's: only the cells' colours
+
+
+def test_wiped_cells_fade_to_the_board_in_the_camera():
+    """The episode model's cell colours follow the wipe steps, and the camera sees them: a cleared
+    cell's pixels are the board's, a marked one's stay dark, a cell wiped one step of three lies
+    a third of the way between."""
+    from mla_jax.sim import camera as camera_lib
+
+    task = WipeBoard()
+    xml, scene = build_scene(task.num_arms, task.objects, task.camera)
+    model = mujoco.MjModel.from_xml_string(xml)
+    task.bind(model, scene)
+    init = task.init(jax.random.PRNGKey(2), model, scene)
+    n = wipe_board.CLEAR_STEPS
+    info = dict(init.info, wipe_steps=jnp.array([n + 1.0, 1.0, 0.0]), cleared=jnp.array([True, False, False]))
+    m = mjx.put_model(model)
+    d = mjx.put_data(model, mujoco.MjData(model)).replace(qpos=jnp.asarray(init.qpos))
+    d = mjx.camlight(m, mjx.kinematics(m, d))  # poses and the camera
+    render = jax.jit(lambda m, d: camera_lib.render(m, d, scene.main_camera, scene.camera_ids[0]))
+    rgb, _, _, gid = (np.asarray(x) for x in render(m.replace(**task.physics(m, info)), d))
+    rgb0 = np.asarray(render(m.replace(**task.physics(m, init.info)), d)[0])
+    cells = task.ids["cells"]
+    colour = lambda image, g: image[gid == g].mean(0)
+    assert all((gid == g).sum() >= 4 for g in cells)  # each cell is seen
+    # the renderer shades a colour by a factor of the surface's normal: on the same top face the
+    # colours' ratio is the painted colours' (a hand-worked lerp for the partly wiped cell)
+    ratio = lambda g: colour(rgb, g) / colour(rgb0, g)
+    cell, board = np.array(wipe_board.CELL_RGBA[:3]), np.array(wipe_board.BOARD_RGBA[:3])
+    np.testing.assert_allclose(ratio(cells[0]), board / cell, rtol=1e-4)
+    np.testing.assert_allclose(ratio(cells[1]), ((n - 1) * cell + board) / n / cell, rtol=1e-4)
+    np.testing.assert_allclose(ratio(cells[2]), 1.0, rtol=1e-6)  # untouched
+    # a cleared cell looks like the board's top face (most of the board's pixels)
+    top = lambda g: np.median(rgb[gid == g], 0)  # (a cell's few side pixels are shaded darker)
+    np.testing.assert_allclose(top(cells[0]), top(task.ids["board_surface"]), atol=1e-3)
 
 
 def test_hidden_felt_spring_follows_the_episodes_stiffness(hidden_rig):

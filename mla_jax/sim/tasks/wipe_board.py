@@ -54,8 +54,9 @@ the previous step; ``lifted`` latches once the eraser is ``LIFT_HEIGHT`` above t
 ``scratched``. Success = every cell cleared and not scratched. Progress = 0.1 * lifted +
 0.9 * mean over cells of min(wipe_steps / CLEAR_STEPS, 1), and 0 once scratched.
 
-The cells do not change colour when cleared (``update_info`` cannot write the simulator
-state), so a camera sees all cells marked throughout; the cleared state is in ``info`` only.
+The cameras see the wiping: ``physics`` fades each cell's colour from ``CELL_RGBA`` to the
+board's (``BOARD_RGBA``) in proportion to its wipe steps, so a cleared cell is gone from the
+image (before, every cell looked marked throughout and the cleared state was in ``info`` only).
 
 ``WipeBoard(hidden_physics=True)`` (the task ``wipe_board_hidden``) hides the felt's spring: each
 episode's stiffness is drawn log-uniformly from ``HIDDEN_FELT_STIFFNESS`` (300 to 2400 N/m, 8x;
@@ -73,6 +74,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from mla_jax.sim.scene import CameraSpec
 from mla_jax.sim.task_api import BoundTask, TaskInit
@@ -119,6 +121,10 @@ ERASER_MAX_YAW = 0.4
 
 
 
+BOARD_RGBA = (0.95, 0.95, 0.95, 1.0)
+CELL_RGBA = (0.15, 0.15, 0.15, 1.0)  # the marks, at their first wipe step
+
+
 def _box(name, half, pos, rgba, extra):
     f = lambda v: " ".join(f"{float(x):.6g}" for x in v)
     return f'<geom name="{name}" type="box" size="{f(half)}" pos="{f(pos)}" rgba="{f(rgba)}" {extra}/>'
@@ -140,9 +146,9 @@ def _fragment() -> str:
     )
     springref = -FELT_PRELOAD / FELT_STIFFNESS
     # The board's body origin is the centre of its top face; it collides with the felt only.
-    board = _box("board_surface", BOARD_HALF, (0, 0, -BOARD_HALF[2]), (0.95, 0.95, 0.95, 1), 'contype="8" conaffinity="0" condim="1"')
+    board = _box("board_surface", BOARD_HALF, (0, 0, -BOARD_HALF[2]), BOARD_RGBA, 'contype="8" conaffinity="0" condim="1"')
     cells = "".join(
-        _box(f"board_cell{k}", (CELL_HALF, CELL_HALF, 0.0003), (c, 0, 0.0003), (0.15, 0.15, 0.15, 1), visual)
+        _box(f"board_cell{k}", (CELL_HALF, CELL_HALF, 0.0003), (c, 0, 0.0003), CELL_RGBA, visual)
         for k, c in enumerate(CELL_CENTRES)
     )
     return f"""
@@ -201,6 +207,7 @@ class WipeBoard(BoundTask):
             board_adr=(jadr("board_x"), jadr("board_y"), jadr("board_z"), jadr("board_yaw")),
             felt=int(model.geom("eraser_felt").id),
             board_surface=int(model.geom("board_surface").id),
+            cells=np.array([int(model.geom(f"board_cell{k}").id) for k in range(NUM_CELLS)], np.int32),
         )
 
     def init(self, key, model, scene) -> TaskInit:
@@ -233,11 +240,15 @@ class WipeBoard(BoundTask):
         return TaskInit(qpos=qpos, qvel=jnp.zeros((model.nv,), jnp.float32), info=info)
 
     def physics(self, model, info) -> dict:
-        """The episode's felt spring in the MJX model (``_common.SpringJoint.fields``: its
-        stiffness, the same preload); none for the nominal task."""
-        if not self.hidden_physics:
-            return {}
-        return self.ids["spring"].fields(model, info["felt_stiffness"], FELT_PRELOAD)
+        """The cells' colours, faded by their wipe steps (``geom_rgba``), and on
+        ``wipe_board_hidden`` the episode's felt spring (``_common.SpringJoint.fields``: its
+        stiffness, the same preload)."""
+        wiped = jnp.clip(info["wipe_steps"] / CLEAR_STEPS, 0.0, 1.0)[:, None]
+        rgb = (1.0 - wiped) * jnp.asarray(CELL_RGBA[:3]) + wiped * jnp.asarray(BOARD_RGBA[:3])
+        fields = {"geom_rgba": jnp.asarray(model.geom_rgba).at[self.ids["cells"], :3].set(rgb)}
+        if self.hidden_physics:
+            fields.update(self.ids["spring"].fields(model, info["felt_stiffness"], FELT_PRELOAD))
+        return fields
 
     # ---------------------------------------------------------------------------------
     def board_frame(self, data):
