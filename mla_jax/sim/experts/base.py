@@ -91,14 +91,19 @@ PINCH_REACH = 0.02  # the tcp (between the pads) within this of the held point (
 PINCH_FORCE = 0.2  # ... and both pads pressing with this normal force (newtons): the object is pinched
 
 
+def weaker_pad(sim: SimState, arm_index: int = 0) -> jax.Array:
+    """The smaller of arm ``arm_index``'s two pad normal forces (N; tactile values 0 and 6 of the
+    arm: left and right pad): the force both pads press with at least. -> f32[]"""
+    return jnp.minimum(sim.tactile[arm_index, 0], sim.tactile[arm_index, 6])
+
+
 def pinched(sim: SimState, arm: ArmInfo, point: jax.Array, arm_index: int = 0) -> jax.Array:
     """Whether arm ``arm_index`` (``arm`` its ids) holds an object at ``point`` f32[3] between its
     pads: the tcp within ``PINCH_REACH`` of it and each pad's normal force over ``PINCH_FORCE``
-    (tactile values 0 and 6 of the arm: left and right pad). Resume rules use it to carry on
-    with a grasp a policy made instead of letting go. -> bool[]"""
+    (:func:`weaker_pad`). Resume rules use it to carry on with a grasp a policy made instead of
+    letting go. -> bool[]"""
     pos, _ = tcp(sim, arm)
-    both_pads = jnp.minimum(sim.tactile[arm_index, 0], sim.tactile[arm_index, 6])
-    return (jnp.linalg.norm(pos - point) < PINCH_REACH) & (both_pads > PINCH_FORCE)
+    return (jnp.linalg.norm(pos - point) < PINCH_REACH) & (weaker_pad(sim, arm_index) > PINCH_FORCE)
 
 
 def felt_press(sim: SimState, held_weight: float, arm_index: int = 0) -> jax.Array:

@@ -7,7 +7,8 @@ from typing import Sequence
 import jax.numpy as jnp
 
 from mla_jax.sim.env import RigEnv, SimState
-from mla_jax.sim.experts.base import Expert, ExpertState, advance, move_action, select, tcp, wrap_angle, wrap_half
+from mla_jax.sim.experts.base import (Expert, ExpertState, advance, move_action, select, tcp, weaker_pad, wrap_angle,
+                                      wrap_half)
 from mla_jax.sim.tasks import bimanual_lift as task_mod
 from mla_jax.sim.tasks._common import body_yaw
 
@@ -47,7 +48,7 @@ def make_expert(env: RigEnv, active_arms: Sequence[int] = (0, 1)) -> Expert:
         handles = jnp.where(swap, handles[::-1], handles)
         yaw = wrap_half(body_yaw(d, body))
         target_yaw = jnp.where(es.phase <= 1, yaw, es.memory[0])
-        grip = jnp.minimum(sim.tactile[:, 0], sim.tactile[:, 6])  # f32[2]
+        grip = jnp.stack([weaker_pad(sim, a) for a in range(len(arms))])  # f32[2]
         # Levelling: the hand whose handle is higher rises slower.
         dz = handles[:, 2] - jnp.mean(handles[:, 2]) if both else jnp.zeros(2)
         lift = jnp.stack([pos[:, 0], pos[:, 1], jnp.minimum(LIFT_Z, pos[:, 2] + 0.015 - LEVEL_GAIN * jnp.maximum(dz, 0.0))], 1)

@@ -6,7 +6,7 @@ import numpy as np
 
 from mla_jax.sim.env import RigEnv, SimState
 from mla_jax.sim.experts.base import (Expert, ExpertState, advance, felt_press, initial_expert_state, move_action,
-                                      pinched, select, tcp, wrap_angle, wrap_half)
+                                      pinched, select, tcp, weaker_pad, wrap_angle, wrap_half)
 from mla_jax.sim.tasks import press_stamp as task_mod
 from mla_jax.sim.tasks._common import body_yaw
 
@@ -72,7 +72,7 @@ def make_expert(env: RigEnv, *, blind: bool = False) -> Expert:
         if blind:
             gripped = es.timer >= BLIND_CLOSE_STEPS
         else:
-            gripped = jnp.minimum(sim.tactile[0, 0], sim.tactile[0, 6]) >= GRIP_FORCE
+            gripped = weaker_pad(sim) >= GRIP_FORCE
         paper = d.xpos[paper_id]
         paper_top = paper[2] + task_mod.PAPER_HALF[2]
         offset = pos - stamp  # stamp's place in the hand, once held
