@@ -302,8 +302,8 @@ def evaluation_keys(seed: int, task_name: str, batch_index: int, batch: int) -> 
 def make_control_step(env: RigEnv, horizon: int, *, record: bool = False):
     """One batched control step for ``lax.scan``: ``(states, (action f32[B, D], t)) -> (states, outs)``
     with outs = (success bool[B], progress f32[B]) after the step, plus (qpos, tactile) before it,
-    the action and the task's info before it when ``record``. Steps at ``t >= horizon`` leave the states unchanged (a chunk
-    may overrun)."""
+    the action and the task's info before it when ``record``. Steps at ``t >= horizon`` leave the
+    states unchanged (a chunk may overrun)."""
     step_all = jax.vmap(env.step)
 
     def control_step(states, inputs):
@@ -357,8 +357,8 @@ def make_fused_evaluation(env: RigEnv, controller: Controller, num_steps: Option
         carry0 = (states, controller.init(keys.shape[0]), env_keys)
         (final, _, _), outs = jax.lax.scan(call, carry0, jnp.arange(calls))
         # [calls, k, B, ...] -> [B, horizon, ...]
-        per_step = [jax.tree_util.tree_map(lambda x: jnp.swapaxes(x.reshape((calls * k,) + x.shape[2:])[:horizon], 0, 1), o)
-                    for o in outs]
+        per_step = jax.tree_util.tree_map(lambda x: jnp.swapaxes(x.reshape((calls * k,) + x.shape[2:])[:horizon], 0, 1),
+                                          list(outs))
         recorded = dict(zip(("qpos", "tactile", "actions", "info"), per_step[2:]))
         return EpisodeOutcome(
             success=jax.vmap(env.success)(final),

@@ -131,8 +131,8 @@ class PressStamp(BoundTask):
                 "paper",
                 (
                     GeomSpec("box", PAPER_HALF, rgba=(0.96, 0.96, 0.93, 1), mass=0.02, name="paper_sheet"),
-                    GeomSpec("box", PRINT_HALF, pos=PRINT_HIDDEN_POS, quat=PRINT_COMPILED_QUAT, rgba=PRINT_RGBA, mass=0.0, collide=False,
-                             name="paper_print"),
+                    GeomSpec("box", PRINT_HALF, pos=PRINT_HIDDEN_POS, quat=PRINT_COMPILED_QUAT, rgba=PRINT_RGBA,
+                             mass=0.0, collide=False, name="paper_print"),
                 ),
                 pos=(0.5, 0.1, PAPER_HALF[2]),
             ),
@@ -189,7 +189,8 @@ class PressStamp(BoundTask):
                         jnp.asarray(PRINT_HIDDEN_POS, jnp.float32))
         fields = {
             "geom_pos": jnp.asarray(model.geom_pos).at[g].set(pos),
-            "geom_quat": jnp.asarray(model.geom_quat).at[g].set(_common.yaw_quat(jnp.where(info["pressed"], yaw, 0.0))),
+            "geom_quat": jnp.asarray(model.geom_quat).at[g].set(
+                _common.yaw_quat(jnp.where(info["pressed"], yaw, 0.0))),
         }
         if self.hidden_physics:
             fields.update(self.ids["spring"].fields(model, info["spring_stiffness"], SPRING_PRELOAD))
@@ -260,4 +261,6 @@ def _sprung_fragment(specs) -> str:
         {geom(face)}
       </body>
     </body>
-    <body name="paper" pos="{f(paper.pos)}"><freejoint name="paper_free"/>{"".join(geom(g) for g in paper.geoms)}</body>"""
+    <body name="paper" pos="{f(paper.pos)}"><freejoint name="paper_free"/>
+      {"".join(geom(g) for g in paper.geoms)}
+    </body>"""
