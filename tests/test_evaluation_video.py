@@ -61,9 +61,9 @@ def test_action_panel_traces_the_executed_motion_and_gripper():
 
 def test_render_view_at_the_policy_size_is_the_observation_and_scales_up():
     import jax
-    from mujoco import mjx
 
     from mla_jax.evaluation.video import render_view
+    from mla_jax.sim import probes
     from mla_jax.sim.env import make_env
     from mla_jax.sim.tasks import get_task
 
@@ -81,14 +81,13 @@ def test_render_view_at_the_policy_size_is_the_observation_and_scales_up():
     assert np.mean(np.abs(pooled - image)) < 8.0
     with pytest.raises(ValueError, match="nq"):
         render_view(env, qpos[:, :3])
-    # with each frame's task info the view is the episode's model: here the print a press left
-    pressed = dict(state.info, pressed=jax.numpy.asarray(True), print_pose=jax.numpy.asarray([0.01, 0.0, 0.3]))
-    # (the rig poses geoms in the step's kinematics: the print is seen from the step after the press)
-    posed = jax.jit(mjx.kinematics)(env.episode_model(pressed), state.data)
-    printed = np.asarray(jax.jit(env.observe)(state.replace(info=pressed, data=posed)).image)
-    assert np.mean(np.any(printed != image, -1)) > 4 / 64 ** 2  # the print's pixels
-    info = jax.tree_util.tree_map(lambda x: np.asarray(x)[None], pressed)
-    np.testing.assert_array_equal(render_view(env, qpos, size=image.shape[0], info=info)[0] != printed,
-                                  same != image)
+    # with each frame's task info the view is the episode's model: here a probe's unseen colours
+    probe_env = make_env(probes.probe_task(get_task("press_stamp"), "colour"))
+    probe_state = jax.jit(probe_env.reset)(jax.random.PRNGKey(1))
+    recoloured = np.asarray(jax.jit(probe_env.observe)(probe_state).image)
+    probe_qpos = np.asarray(probe_state.data.qpos)[None]
+    info = jax.tree_util.tree_map(lambda x: np.asarray(x)[None], probe_state.info)
+    assert np.mean(np.any(render_view(probe_env, probe_qpos, size=64)[0] != recoloured, -1)) > 10 / 64 ** 2
+    assert np.mean(render_view(probe_env, probe_qpos, size=64, info=info)[0] != recoloured) < 1e-3
     with pytest.raises(ValueError, match=r"one entry per frame \(1\)"):
-        render_view(env, qpos, info={"pressed": np.zeros((2,), bool)})
+        render_view(probe_env, probe_qpos, info={"probe_rgb": np.zeros((2, 3))})

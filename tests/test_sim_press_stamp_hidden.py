@@ -61,9 +61,7 @@ def test_same_scene_per_key_and_a_log_uniform_hidden_stiffness(rigs):
     lo, hi = press_stamp.HIDDEN_SPRING_STIFFNESS
     assert lo <= min(ks) and max(ks) <= hi
     assert np.std(np.log(ks)) == pytest.approx(np.log(hi / lo) / np.sqrt(12), rel=0.2)
-    # the nominal task's physics only places the print (tests/test_sim_press_stamp_print.py)
-    assert set(task.physics(model, a.info)) == {"geom_pos", "geom_quat"}
-    assert {"geom_pos", "geom_quat", "jnt_stiffness"} <= set(hidden.physics(hmodel, b.info))
+    assert task.physics(model, a.info) == {}
 
 
 def _press_on_paper(rig, key, push):

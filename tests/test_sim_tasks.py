@@ -86,7 +86,7 @@ def test_press_stamp_initial_conditions_random_and_deterministic(stamp_env):
     assert np.all(np.abs(2 * np.arctan2(quats[:, 3], quats[:, 0])) <= press_stamp.MAX_YAW + 1e-6)
     again = task.init(jax.random.PRNGKey(3), model, scene)
     np.testing.assert_array_equal(np.asarray(again.qpos), np.asarray(inits[3].qpos))
-    assert set(inits[0].info) == {"press_force", "max_press_force", "pressed", "lifted", "done", "print_pose"}
+    assert set(inits[0].info) == {"press_force", "max_press_force", "pressed", "lifted", "done"}
     # The arm starts at the scene's home posture.
     arm_adr = list(scene.arms[0].joint_qpos_adr)
     np.testing.assert_allclose(np.asarray(inits[0].qpos)[arm_adr], np.asarray(scene.home_qpos)[arm_adr])

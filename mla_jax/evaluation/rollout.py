@@ -103,7 +103,7 @@ class EpisodeOutcome:
     tactile: Optional[jax.Array] = None  # f32[B, T, A, 12] the tactile features before each step
     actions: Optional[jax.Array] = None  # f32[B, T, A*7] the controller's action at each step (the rig clips it)
     # the task's events before each step, {name: [B, T, ...]}: the episode's model of each frame
-    # (``RigEnv.episode_model``: a press_stamp print, a probe's colours) for the videos
+    # (``RigEnv.episode_model``: wipe_board's wiped cells, a probe's colours) for the videos
     info: Optional[dict] = None
 
 

@@ -107,7 +107,7 @@ def render_view(env, qpos: np.ndarray, size: int = VIEW_SIZE, info: dict | None 
     W keeping the camera's aspect. The camera's pose and field of view are the policy's; only
     the resolution differs. ``info`` ({name: [T, ...]}, ``EpisodeOutcome.info``): the task's
     events of each frame, which give its episode model (``RigEnv.episode_model``: what the
-    policy's camera saw of a press_stamp print or a probe's colours); without it the scene's.
+    policy's camera saw of wipe_board's wiped cells or a probe's colours); without it the scene's.
     """
     qpos = _positions(env, qpos)
     view, cam_id = _view_camera(env, size), env.scene.camera_ids[0]

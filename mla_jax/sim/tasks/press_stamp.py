@@ -10,14 +10,6 @@ Events (``info``): ``press_force`` is the current stamp-face/paper normal force 
 carried ``LIFT_HEIGHT`` above the table; ``done`` latches once the stamp is ``LIFT_HEIGHT``
 above the paper after a press. Success = ``done`` (the press event is required).
 
-The press leaves a print: a thin ink geom (``paper_print``, the face's footprint, no contacts)
-hidden inside the sheet until ``pressed`` latches, then laid on the sheet's top where the face
-was at that step (``print_pose``: x, y and heading in the paper's frame, kept on the sheet;
-``physics`` moves it, the next step's kinematics poses it). The cameras see it once the stamp
-leaves it. Without it a stamp held just over a pressed sheet looked the same as one held over a
-fresh sheet, and policies trained on the press failed on both sides of it: some raised a stamp
-they had not pressed, others pressed and never lifted it off.
-
 ``PressStamp(hidden_physics=True)`` (the task ``press_stamp_hidden``) makes it a self-inking
 stamp: its face (body ``stamp_face_body``) rides on a preloaded spring inside the handle (slide
 joint ``stamp_spring``, ``SPRING_PRELOAD`` at rest, ``SPRING_TRAVEL`` of compression before it
@@ -57,13 +49,6 @@ STAMP_HANDLE_HALF = (0.018, 0.02, 0.025)  # pinched across its x extent
 STAMP_CAP_HALF = (0.021, 0.02, 0.006)  # a knob on the handle: it rests on the pads, so a held stamp cannot slide down
 GRASP_HEIGHT = 0.057  # handle point the fingers close on (pad tops 3 mm under the knob), above the stamp face
 PAPER_HALF = (0.05, 0.05, 0.001)
-PRINT_HALF = (STAMP_BASE_HALF[0], STAMP_BASE_HALF[1], 0.0002)  # the face's footprint, 0.4 mm of ink
-PRINT_RGBA = (0.3, 0.1, 0.45, 1.0)  # violet ink, unlike the red face
-PRINT_HIDDEN_POS = (0.0, 0.0, -0.0005)  # inside the 2 mm sheet: no ray reaches it
-# compiled half a turn about z (the same box): a geom compiled unrotated in its body's frame takes
-# the body's orientation (MuJoCo's geom_sameframe) and would ignore the heading ``physics`` writes
-PRINT_COMPILED_QUAT = (0.0, 0.0, 0.0, 1.0)
-PRINT_TOP_Z = PAPER_HALF[2] + PRINT_HALF[2] + 0.0001  # on the sheet, in the paper's frame
 STAMP_X = (0.42, 0.55)
 PAPER_X = (0.42, 0.56)
 SIDE_Y = (0.06, 0.15)  # |y| of either object
@@ -129,11 +114,7 @@ class PressStamp(BoundTask):
             ),
             ObjectSpec(
                 "paper",
-                (
-                    GeomSpec("box", PAPER_HALF, rgba=(0.96, 0.96, 0.93, 1), mass=0.02, name="paper_sheet"),
-                    GeomSpec("box", PRINT_HALF, pos=PRINT_HIDDEN_POS, quat=PRINT_COMPILED_QUAT, rgba=PRINT_RGBA,
-                             mass=0.0, collide=False, name="paper_print"),
-                ),
+                (GeomSpec("box", PAPER_HALF, rgba=(0.96, 0.96, 0.93, 1), mass=0.02, name="paper_sheet"),),
                 pos=(0.5, 0.1, PAPER_HALF[2]),
             ),
         )
@@ -151,7 +132,6 @@ class PressStamp(BoundTask):
             paper_adr=_common.free_joint_qpos_adr(model, b["paper"]),
             face=gid("stamp_face"),
             sheet=gid("paper_sheet"),
-            print=gid("paper_print"),
         )
 
     def init(self, key, model, scene) -> TaskInit:
@@ -171,7 +151,6 @@ class PressStamp(BoundTask):
             "pressed": jnp.zeros((), bool),
             "lifted": jnp.zeros((), bool),
             "done": jnp.zeros((), bool),
-            "print_pose": jnp.zeros((3,), jnp.float32),
         }
         if self.hidden_physics:
             info["smudged"] = jnp.zeros((), bool)
@@ -180,32 +159,11 @@ class PressStamp(BoundTask):
         return TaskInit(qpos=qpos, qvel=jnp.zeros((model.nv,), jnp.float32), info=info)
 
     def physics(self, model, info) -> dict:
-        """The print's place (``geom_pos``, ``geom_quat``: inside the sheet until ``pressed``,
-        then at ``print_pose``) and, on ``press_stamp_hidden``, the episode's face spring
-        (``_common.SpringJoint.fields``: its stiffness, the same preload)."""
-        g = self.ids["print"]
-        x, y, yaw = info["print_pose"][0], info["print_pose"][1], info["print_pose"][2]
-        pos = jnp.where(info["pressed"], jnp.stack([x, y, jnp.asarray(PRINT_TOP_Z, jnp.float32)]),
-                        jnp.asarray(PRINT_HIDDEN_POS, jnp.float32))
-        fields = {
-            "geom_pos": jnp.asarray(model.geom_pos).at[g].set(pos),
-            "geom_quat": jnp.asarray(model.geom_quat).at[g].set(
-                _common.yaw_quat(jnp.where(info["pressed"], yaw, 0.0))),
-        }
-        if self.hidden_physics:
-            fields.update(self.ids["spring"].fields(model, info["spring_stiffness"], SPRING_PRELOAD))
-        return fields
-
-    def _face_on_paper(self, data) -> jax.Array:
-        """Where the stamp's face is on the sheet: x, y and heading in the paper's frame, the centre
-        kept where the whole print lies on the sheet. -> f32[3]"""
-        ids = self.ids
-        rot = data.xmat[ids["paper"]].reshape(3, 3)
-        local = rot.T @ (data.xpos[ids["stamp"]] - data.xpos[ids["paper"]])
-        room = jnp.array([PAPER_HALF[0] - PRINT_HALF[0], PAPER_HALF[1] - PRINT_HALF[1]])
-        xy = jnp.clip(local[:2], -room, room)
-        yaw = _common.body_yaw(data, ids["stamp"]) - _common.body_yaw(data, ids["paper"])
-        return jnp.concatenate([xy, yaw[None]]).astype(jnp.float32)
+        """The episode's face spring in the MJX model (``_common.SpringJoint.fields``: its
+        stiffness, the same preload); none for the nominal task."""
+        if not self.hidden_physics:
+            return {}
+        return self.ids["spring"].fields(model, info["spring_stiffness"], SPRING_PRELOAD)
 
     def update_info(self, info, data, tactile):
         del tactile
@@ -222,8 +180,6 @@ class PressStamp(BoundTask):
             "pressed": pressed,
             "lifted": lifted,
             "done": done,
-            # where the face was when the press first passed the threshold
-            "print_pose": jnp.where(pressed & ~info["pressed"], self._face_on_paper(data), info["print_pose"]),
         }
         if self.hidden_physics:
             new["smudged"] = info["smudged"] | (force > self.smudge_force)
@@ -261,6 +217,4 @@ def _sprung_fragment(specs) -> str:
         {geom(face)}
       </body>
     </body>
-    <body name="paper" pos="{f(paper.pos)}"><freejoint name="paper_free"/>
-      {"".join(geom(g) for g in paper.geoms)}
-    </body>"""
+    <body name="paper" pos="{f(paper.pos)}"><freejoint name="paper_free"/>{geom(paper.geoms[0])}</body>"""
