@@ -14,9 +14,10 @@
 # 82 / 100 at the end (64 min), with the paper's sampler; sampled deterministically (what the
 # ladder's checkpoints now record, NOISE_SCALE=0) 46 / 50 and 94 / 100 at 3k. One takeover round
 # after the end lowered it (24 / 50, with the expert's earlier resume rule). On press_stamp
-# (TASK=press_stamp ROUNDS=1) it reaches 26 / 50 at 2k steps, 30 / 50 at 4k, and the takeover
-# round takes that to 38 / 50 and 78 / 100 on other keys in 61 minutes in all. See "The full
-# rung" in the README for what each choice was measured against.
+# (TASK=press_stamp ROUNDS=2) it reaches 26 / 50 at 2k steps, 30 / 50 at 4k; the first takeover
+# round takes that to 38 / 50 (78 / 100 on other keys, 61 minutes in all), the second to 43 / 50
+# (79 / 100 on other keys, about 90 minutes in all). See "The full rung" in the README for what
+# each choice was measured against.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export RUNG=full
