@@ -290,7 +290,8 @@ def test_hidden_felt_spring_follows_the_episodes_stiffness(hidden_rig):
 
 def test_episode_models_carry_the_hidden_felt_in_mjx_and_in_c():
     """``RigEnv.episode_model`` (MJX) and the C loop's ``episode_mj_model`` both give the episode
-    its own felt and leave the scene's model alone; the nominal task runs the scene's model."""
+    its own felt and leave the scene's model alone; the nominal task's episode model differs from
+    the scene's in its cells' colours only."""
     from mla_jax.evaluation.mujoco_loop import episode_mj_model
 
     env = env_lib.make_env(get_task("wipe_board_hidden"))
@@ -306,7 +307,16 @@ def test_episode_models_carry_the_hidden_felt_in_mjx_and_in_c():
     assert env.mj_model.jnt_stiffness[ids["spring"].joint] == wipe_board.FELT_STIFFNESS  # untouched
     nominal = env_lib.make_env(WipeBoard())
     info0 = nominal.task.init(jax.random.PRNGKey(4), nominal.mj_model, nominal.scene).info
-    assert episode_mj_model(nominal, info0) is nominal.mj_model and nominal.episode_model(info0) is nominal.mjx_model
+    assert set(nominal.task.physics(nominal.mjx_model, info0)) == {"geom_rgba"}
+    wiped = dict(info0, wipe_steps=jnp.array([wipe_board.CLEAR_STEPS, 0.0, 0.0]))
+    mx, mc = nominal.episode_model(wiped), episode_mj_model(nominal, wiped)
+    cells = nominal.task.ids["cells"]
+    for m in (np.asarray(mx.geom_rgba), mc.geom_rgba):
+        np.testing.assert_allclose(m[cells[0]], wipe_board.BOARD_RGBA, rtol=1e-6)  # the cleared cell
+        np.testing.assert_allclose(m[cells[1]], wipe_board.CELL_RGBA, rtol=1e-6)
+        rest = np.setdiff1d(np.arange(len(m)), cells)
+        np.testing.assert_array_equal(m[rest], nominal.mj_model.geom_rgba[rest])
+    np.testing.assert_allclose(nominal.mj_model.geom_rgba[cells[0]], wipe_board.CELL_RGBA, rtol=1e-6)  # untouched
 
 
 def test_hidden_variant_clears_only_inside_its_narrower_band(rig, hidden_rig):
