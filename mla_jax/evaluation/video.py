@@ -111,19 +111,18 @@ def render_view(env, qpos: np.ndarray, size: int = VIEW_SIZE, info: dict | None 
     """
     qpos = _positions(env, qpos)
     view, cam_id = _view_camera(env, size), env.scene.camera_ids[0]
-    if info is None:
-        frame = jax.jit(lambda q: _to_uint8(camera_lib.render(env.mjx_model, _posed(env, q), view, cam_id)[0]))
-        return np.stack([np.asarray(frame(q)) for q in qpos])
-    lengths = {k: np.shape(v)[0] for k, v in info.items()}
-    if any(n != qpos.shape[0] for n in lengths.values()):
-        raise ValueError(f"info must hold one entry per frame ({qpos.shape[0]}), got lengths {lengths}")
+    if info is not None:
+        lengths = {k: np.shape(v)[0] for k, v in info.items()}
+        if any(n != qpos.shape[0] for n in lengths.values()):
+            raise ValueError(f"info must hold one entry per frame ({qpos.shape[0]}), got lengths {lengths}")
+    per_frame = [None if info is None else jax.tree_util.tree_map(lambda x: x[t], info) for t in range(len(qpos))]
 
     @jax.jit
     def frame(q, i):
-        m = env.episode_model(i)
+        m = env.mjx_model if i is None else env.episode_model(i)
         return _to_uint8(camera_lib.render(m, _posed(env, q, m), view, cam_id)[0])
 
-    return np.stack([np.asarray(frame(q, jax.tree_util.tree_map(lambda x: x[t], info))) for t, q in enumerate(qpos)])
+    return np.stack([np.asarray(frame(q, i)) for q, i in zip(qpos, per_frame)])
 
 
 def render_observations(env, qpos: np.ndarray, size: int = VIEW_SIZE) -> tuple:
