@@ -219,7 +219,8 @@ def evaluate_task(args, name: str, out_dir: pathlib.Path) -> tuple[report_lib.Ta
                 videos.append(video.write_video(out_dir / "videos" / f"{name}_{e:02d}.gif", frames))
                 # the same episode for the viewer (python -m mla_jax.viz OUT --episode e)
                 viz.save_evaluation_episode(out_dir / viz.EPISODES_DIR / f"{name}_{e:02d}.npz", name, qpos,
-                                            tactile, actions, bool(np.asarray(outcome.success)[e]))
+                                            tactile, actions, bool(np.asarray(outcome.success)[e]),
+                                            info=info, probe=args.probe)
     result = report_lib.summarize_task(name, success, progress, length)
     # the first batch includes compilation; the steady rate is over the others when there are any
     steady = timings[1:] or timings

@@ -13,8 +13,9 @@ Everything lies on one ``step`` timeline (the control step):
   ``action/executed/arm{a}/...`` (after the rig's per-step limits, ``sim.control.clip_action``).
 
 Evaluations keep the episodes they make videos of (``evaluate.py --videos N``) as
-``EVAL_DIR/episodes/<task>_<e>.npz`` (positions, tactile features, commanded actions); the
-viewer renders the camera, depth and point cloud from those positions with the task's scene.
+``EVAL_DIR/episodes/<task>_<e>.npz`` (positions, tactile features, commanded actions, the task's
+events and the probe); the viewer renders the camera, depth and point cloud from those positions
+with each frame's episode model (as the policy's camera saw it).
 Open a recording with the rerun viewer (``rerun FILE.rrd``; ``pip install rerun-sdk``).
 """
 from __future__ import annotations
@@ -44,15 +45,23 @@ def _rerun():
     return rr
 
 
+INFO_PREFIX = "info."  # an evaluation episode's per-step task events: npz keys info.<name>
+
+
 def save_evaluation_episode(path: str | pathlib.Path, task: str, qpos: np.ndarray, tactile: np.ndarray,
-                            actions: np.ndarray, success: bool) -> pathlib.Path:
+                            actions: np.ndarray, success: bool, *, info: Optional[dict] = None,
+                            probe: Optional[str] = None) -> pathlib.Path:
     """Keeps one evaluated episode for the viewer: ``qpos f32[T, nq]`` before each step,
-    ``tactile f32[T, A, 12]`` before each step, ``actions f32[T, A*7]`` as the policy commanded them."""
+    ``tactile f32[T, A, 12]`` before each step, ``actions f32[T, A*7]`` as the policy commanded them;
+    ``info`` ({name: [T, ...]}, ``EpisodeOutcome.info``): the task's events per step, from which the
+    viewer rebuilds each frame's episode model (a hidden spring, wiped cells, a probe's colours);
+    ``probe``: the generalization probe the episode ran under (``mla_jax.sim.probes``), if any."""
     path = pathlib.Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    np.savez_compressed(path, task=np.array(task), qpos=np.asarray(qpos, np.float32),
+    events = {INFO_PREFIX + k: np.asarray(v) for k, v in (info or {}).items()}
+    np.savez_compressed(path, task=np.array(task), probe=np.array(probe or ""), qpos=np.asarray(qpos, np.float32),
                         tactile=np.asarray(tactile, np.float32), actions=np.asarray(actions, np.float32),
-                        success=np.array(bool(success)))
+                        success=np.array(bool(success)), **events)
     return path
 
 
@@ -141,8 +150,15 @@ def record_evaluation_episode(eval_dir: str | pathlib.Path, index: int, out: str
     missing = sorted({"task", "qpos", "tactile", "actions"} - set(saved))
     if missing:
         raise DataError(f"missing {missing} (not written by evaluate.py)", dataset=str(path))
-    env = make_env(get_task(str(saved["task"])))
-    images, depths, points = render_observations(env, saved["qpos"], size or VIEW_SIZE)
+    rig_task = get_task(str(saved["task"]))
+    probe = str(saved.get("probe", ""))
+    if probe:
+        from mla_jax.sim.probes import probe_task
+
+        rig_task = probe_task(rig_task, probe)
+    env = make_env(rig_task)
+    info = {k[len(INFO_PREFIX):]: v for k, v in saved.items() if k.startswith(INFO_PREFIX)} or None
+    images, depths, points = render_observations(env, saved["qpos"], size or VIEW_SIZE, info)
     executed = np.asarray(jax.vmap(lambda a: control.clip_actions(a, env.num_arms))(saved["actions"]))
     rec = rr.RecordingStream("mla_jax_evaluation")
     rec.save(str(out))

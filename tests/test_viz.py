@@ -83,3 +83,26 @@ def test_an_evaluation_episode_shows_commanded_and_executed_actions(tmp_path):
     points = np.asarray(got["/world/points"]["Points3D:positions"][0], np.float32)
     assert len(points) > 20 and np.all(points[:, 2] > 0.0)
     assert got["/outcome"]["TextDocument:text"] == [["failure"]]
+
+
+def test_a_probed_evaluation_episode_is_drawn_with_its_episode_model(tmp_path):
+    """A colour probe's episode, saved with its task events and probe, renders in the viewer with
+    the colours the policy's camera saw, not the scene's."""
+    import jax
+
+    from mla_jax.sim import probes
+    from mla_jax.sim.env import make_env
+    from mla_jax.sim.tasks import get_task
+
+    env = make_env(probes.probe_task(get_task("press_stamp"), "colour"))
+    state = jax.jit(env.reset)(jax.random.PRNGKey(1))
+    seen = np.asarray(jax.jit(env.observe)(state).image)  # the policy's 64 x 64 camera
+    info = jax.tree_util.tree_map(lambda x: np.asarray(x)[None], state.info)
+    viz.save_evaluation_episode(tmp_path / viz.EPISODES_DIR / "press_stamp_00.npz", "press_stamp",
+                                np.asarray(state.data.qpos)[None], np.zeros((1, 1, 12), np.float32),
+                                np.zeros((1, 7), np.float32), success=False, info=info, probe="colour")
+    out = tmp_path / "e.rrd"
+    assert viz.main([str(tmp_path), "--episode", "0", "--size", str(seen.shape[0]), "--out", str(out)]) == 0
+    image = read_back(out)["/camera/image"]
+    pixels = np.frombuffer(bytes(image["Image:buffer"][0][0]), np.uint8).reshape(seen.shape)
+    assert np.mean(pixels != seen) < 1e-3

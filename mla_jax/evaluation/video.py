@@ -101,6 +101,20 @@ def _to_uint8(rgb: jax.Array) -> jax.Array:
     return jnp.round(jnp.clip(rgb, 0.0, 1.0) * 255.0).astype(jnp.uint8)  # as RigEnv.observe
 
 
+def _frame_infos(info: dict | None, num_frames: int) -> list:
+    """``info`` ({name: [T, ...]}) split into one dict per frame, or ``[None] * T`` without it."""
+    if info is None:
+        return [None] * num_frames
+    lengths = {k: np.shape(v)[0] for k, v in info.items()}
+    if any(n != num_frames for n in lengths.values()):
+        raise ValueError(f"info must hold one entry per frame ({num_frames}), got lengths {lengths}")
+    return [jax.tree_util.tree_map(lambda x: x[t], info) for t in range(num_frames)]
+
+
+def _frame_model(env, info: dict | None) -> mjx.Model:
+    return env.mjx_model if info is None else env.episode_model(info)
+
+
 def render_view(env, qpos: np.ndarray, size: int = VIEW_SIZE, info: dict | None = None) -> np.ndarray:
     """Renders ``env``'s main camera at ``size`` pixels high for each of ``qpos: f32[T, nq]``
     (the positions an evaluation recorded, ``EpisodeOutcome.qpos``) -> ``uint8[T, size, W, 3]``,
@@ -111,38 +125,35 @@ def render_view(env, qpos: np.ndarray, size: int = VIEW_SIZE, info: dict | None 
     """
     qpos = _positions(env, qpos)
     view, cam_id = _view_camera(env, size), env.scene.camera_ids[0]
-    if info is not None:
-        lengths = {k: np.shape(v)[0] for k, v in info.items()}
-        if any(n != qpos.shape[0] for n in lengths.values()):
-            raise ValueError(f"info must hold one entry per frame ({qpos.shape[0]}), got lengths {lengths}")
-    per_frame = [None if info is None else jax.tree_util.tree_map(lambda x: x[t], info) for t in range(len(qpos))]
 
     @jax.jit
     def frame(q, i):
-        m = env.mjx_model if i is None else env.episode_model(i)
+        m = _frame_model(env, i)
         return _to_uint8(camera_lib.render(m, _posed(env, q, m), view, cam_id)[0])
 
-    return np.stack([np.asarray(frame(q, i)) for q, i in zip(qpos, per_frame)])
+    return np.stack([np.asarray(frame(q, i)) for q, i in zip(qpos, _frame_infos(info, len(qpos)))])
 
 
-def render_observations(env, qpos: np.ndarray, size: int = VIEW_SIZE) -> tuple:
+def render_observations(env, qpos: np.ndarray, size: int = VIEW_SIZE, info: dict | None = None) -> tuple:
     """For each of ``qpos: f32[T, nq]``: the main camera's image and depth at ``size`` pixels
     high, and the point cloud the policy's camera gives (``env``'s resolution and workspace).
-    -> ``(uint8[T, size, W, 3], f32[T, size, W], [f32[N_t, 3]] * T)``, each cloud its kept points."""
+    -> ``(uint8[T, size, W, 3], f32[T, size, W], [f32[N_t, 3]] * T)``, each cloud its kept points.
+    ``info``: each frame's task events, for its episode model (as :func:`render_view`)."""
     qpos = _positions(env, qpos)
-    view, m, cam_id = _view_camera(env, size), env.mjx_model, env.scene.camera_ids[0]
+    view, cam_id = _view_camera(env, size), env.scene.camera_ids[0]
     cam = env.scene.main_camera
 
     @jax.jit
-    def frame(q):
-        d = _posed(env, q)
+    def frame(q, i):
+        m = _frame_model(env, i)
+        d = _posed(env, q, m)
         rgb, depth, _, _ = camera_lib.render(m, d, view, cam_id)
         cloud, valid = camera_lib.camera_point_cloud(m, d, cam, cam_id, env.num_points, env.workspace)
         return _to_uint8(rgb), depth, cloud, valid
 
     images, depths, clouds = [], [], []
-    for q in qpos:
-        image, depth, cloud, valid = jax.device_get(frame(q))
+    for q, i in zip(qpos, _frame_infos(info, len(qpos))):
+        image, depth, cloud, valid = jax.device_get(frame(q, i))
         images.append(image)
         depths.append(depth)
         # with fewer kept hits than points the cloud repeats its first point (all zeros with none)
