@@ -28,6 +28,7 @@ TASKS=${TASKS:-press_stamp_hidden,wipe_board_hidden}
 VARIANTS=${VARIANTS:-full no_tactile no_point_cloud image_only scene_contrastive no_contrastive sft_only adjacent_future}
 SFT_STEPS=${SFT_STEPS:-6000}
 POST_STEPS=${POST_STEPS:-2000}
+POST_LR=${POST_LR:-3e-4}  # the post stage fine-tunes a trained policy (the SFT stage: LR, default 1e-3)
 OUT=${OUT:-runs/ablations}
 export RUNG=full DEMOS=${DEMOS:-$OUT/demos}
 export BATCH=${BATCH:-64} IMAGE_SHIFT=${IMAGE_SHIFT:-0} POINT_JITTER=${POINT_JITTER:-0} POINT_POS=${POINT_POS:-hand}
@@ -57,7 +58,7 @@ for task in "${tasks[@]}"; do
     if [ ! -d "$sft_run/train/checkpoints/$SFT_STEPS" ]; then  # a shared SFT run is trained once
       TASK="$task" OUT="$sft_run" STEPS="$SFT_STEPS" CONTRAST="$contrast" EVAL=0 bash scripts/ladder.sh "${sft[@]}" "$@"
     fi
-    TASK="$task" OUT="$run" STEPS="$POST_STEPS" CONTRAST="$contrast" STAGE=post bash scripts/ladder.sh \
+    TASK="$task" OUT="$run" STEPS="$POST_STEPS" LR="$POST_LR" CONTRAST="$contrast" STAGE=post bash scripts/ladder.sh \
       --config.init_from="$sft_run/train" "${sft[@]}" "${post[@]}" "$@"
   done
   # shellcheck disable=SC2086
