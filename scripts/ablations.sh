@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The paper's ablations on the rig: one policy per variant and task, trained from the same
 # demonstrations with the same budget and evaluated on the same fresh reset keys:
-#   TASKS=press_stamp_hidden,wipe_board_hidden SFT_STEPS=6000 POST_STEPS=2000 bash scripts/ablations.sh
+#   TASKS=lift_fragile,press_stamp_hidden SFT_STEPS=3000 POST_STEPS=1000 bash scripts/ablations.sh
 # Variants (VARIANTS="..."; default all, in this order):
 #   full               SFT (token-level contrastive loss) then post-training (future image, point
 #                      cloud and tactile at the next keyframe), every input
@@ -24,10 +24,10 @@
 # (an interrupted stage resumes from its last checkpoint). Extra arguments go to every train.py run.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-TASKS=${TASKS:-press_stamp_hidden,wipe_board_hidden}
+TASKS=${TASKS:-lift_fragile,press_stamp_hidden}
 VARIANTS=${VARIANTS:-full no_tactile no_point_cloud image_only scene_contrastive no_contrastive sft_only adjacent_future}
-SFT_STEPS=${SFT_STEPS:-6000}
-POST_STEPS=${POST_STEPS:-2000}
+SFT_STEPS=${SFT_STEPS:-3000}
+POST_STEPS=${POST_STEPS:-1000}
 POST_LR=${POST_LR:-3e-4}  # the post stage fine-tunes a trained policy (the SFT stage: LR, default 1e-3)
 OUT=${OUT:-runs/ablations}
 export RUNG=full DEMOS=${DEMOS:-$OUT/demos}
