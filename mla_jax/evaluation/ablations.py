@@ -102,6 +102,7 @@ def bar_chart(rows: Sequence[AblationRow], path, *, width: int = 720, height: in
         draw.line([(left, y(tick)), (width - right, y(tick))], fill=(225, 225, 225))
         draw.text((4, y(tick) - 6), f"{tick:.1f}", fill=(0, 0, 0))
     group = plot_w / len(variants)
+    longest = max(len(v) for v in variants)
     bar = group * 0.8 / len(tasks)
     by_key = {(r.variant, r.task): r for r in rows}
     for i, variant in enumerate(variants):
@@ -118,7 +119,9 @@ def bar_chart(rows: Sequence[AblationRow], path, *, width: int = 720, height: in
             draw.line([(cx, y(lo)), (cx, y(hi))], fill=(0, 0, 0), width=2)
             for v in (lo, hi):
                 draw.line([(cx - bar * 0.2, y(v)), (cx + bar * 0.2, y(v))], fill=(0, 0, 0), width=2)
-        draw.text((left + i * group + 2, height - bottom + 6), variant[:14], fill=(0, 0, 0))
+        # full names; every other one a line lower where they would run into each other
+        label_y = height - bottom + 6 + (14 if i % 2 and group < 6.5 * longest else 0)
+        draw.text((left + i * group + 2, label_y), variant, fill=(0, 0, 0))
     draw.line([(left, y(0.0)), (width - right, y(0.0))], fill=(0, 0, 0))
     for j, task in enumerate(tasks):  # legend
         lx = left + j * 170
