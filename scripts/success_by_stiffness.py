@@ -1,10 +1,12 @@
-"""Successes of press_stamp_hidden evaluations by each episode's hidden spring stiffness.
+"""Successes of hidden-physics evaluations by each episode's hidden spring stiffness.
 
     python scripts/success_by_stiffness.py EVAL/report.json [...] [--bins 4]
 
-The stiffness of every evaluated episode is drawn again from its reset key (the keys evaluate.py
-used: ``rollout.evaluation_keys`` with the report's seed and batch), so nothing but the report is
-read; the bins split the task's log-uniform range into equal parts.
+For every hidden-stiffness task in a report (press_stamp_hidden's stamp spring,
+wipe_board_hidden's felt), the stiffness of each evaluated episode is recovered from its reset key
+(the keys evaluate.py used: ``rollout.evaluation_keys`` with the report's seed and batch) through
+``RigEnv.initial_info``, the same draw ``RigEnv.reset`` makes, so nothing but the report is read;
+the bins split the task's log-uniform range into equal parts.
 """
 from __future__ import annotations
 
@@ -15,22 +17,32 @@ import jax
 import numpy as np
 
 from mla_jax.evaluation.rollout import evaluation_keys
-from mla_jax.sim.tasks import _common
-from mla_jax.sim.tasks import press_stamp
+from mla_jax.sim.env import make_env
+from mla_jax.sim.tasks import get_task, press_stamp, wipe_board
 
-TASK = "press_stamp_hidden"
+# task -> (its info key, the (low, high) N/m range it draws from)
+HIDDEN_STIFFNESS = {
+    "press_stamp_hidden": ("spring_stiffness", press_stamp.HIDDEN_SPRING_STIFFNESS),
+    "wipe_board_hidden": ("felt_stiffness", wipe_board.HIDDEN_FELT_STIFFNESS),
+}
 
 
-def episode_stiffness(seed: int, episodes: int, batch: int) -> np.ndarray:
-    """N/m of the spring of each of the first ``episodes`` evaluation episodes -> f32[episodes]."""
-    out = []
-    for i in range(-(-episodes // batch)):
-        keys, _ = evaluation_keys(seed, TASK, i, batch)
-        for key in keys:
-            k_init, _ = jax.random.split(key)  # as RigEnv.reset hands the task its key
-            out.append(float(_common.log_uniform(jax.random.fold_in(k_init, press_stamp.HIDDEN_STREAM),
-                                                 *press_stamp.HIDDEN_SPRING_STIFFNESS)))
-    return np.asarray(out[:episodes], np.float32)
+def episode_stiffness(task: str, seed: int, episodes: int, batch: int) -> np.ndarray:
+    """N/m of the hidden spring of each of the first ``episodes`` evaluation episodes of ``task``
+    -> f32[episodes]."""
+    field, _ = HIDDEN_STIFFNESS[task]
+    env = make_env(get_task(task))
+    initial_info = jax.jit(jax.vmap(env.initial_info))
+    out = [np.asarray(initial_info(evaluation_keys(seed, task, i, batch)[0])[field])
+           for i in range(-(-episodes // batch))]
+    return np.concatenate(out)[:episodes].astype(np.float32)
+
+
+def stiffness_bins(stiffness: np.ndarray, low: float, high: float, bins: int) -> tuple[np.ndarray, np.ndarray]:
+    """Equal log-width bins over [low, high]: (edges f32[bins + 1], each episode's bin i32[N]);
+    a draw at ``high`` itself falls in the last bin."""
+    edges = np.geomspace(low, high, bins + 1)
+    return edges, np.clip(np.digitize(stiffness, edges) - 1, 0, bins - 1)
 
 
 def main(argv=None) -> int:
@@ -38,20 +50,23 @@ def main(argv=None) -> int:
     p.add_argument("reports", nargs="+")
     p.add_argument("--bins", type=int, default=4)
     args = p.parse_args(argv)
-    edges = np.geomspace(*press_stamp.HIDDEN_SPRING_STIFFNESS, args.bins + 1)
-    edges[-1] *= 1.0001  # the top draw falls in the last bin
     for path in args.reports:
-        report = json.load(open(path))
-        result, meta = report["tasks"][TASK], report["meta"]
+        with open(path) as f:
+            report = json.load(f)
+        meta = report["meta"]
         if not str(meta.get("reset_keys", "fresh")).startswith("fresh"):
             raise SystemExit(f"{path}: evaluated on demonstration keys; this reads fresh evaluation keys only")
-        k = episode_stiffness(int(meta["seed"]), int(result["episodes"]), int(meta["batch"]))
-        success = np.asarray(result["per_episode_success"], bool)
-        cells = []
-        for lo, hi in zip(edges[:-1], edges[1:]):
-            inside = (k >= lo) & (k < hi)
-            cells.append(f"{lo:.0f}-{min(hi, edges[-1] / 1.0001):.0f} N/m: {int(success[inside].sum())}/{int(inside.sum())}")
-        print(f"{path}: {int(success.sum())}/{len(success)};  " + ";  ".join(cells))
+        tasks = [t for t in report["tasks"] if t in HIDDEN_STIFFNESS]
+        if not tasks:
+            raise SystemExit(f"{path}: no hidden-stiffness task ({', '.join(HIDDEN_STIFFNESS)}) in its report")
+        for task in tasks:
+            result = report["tasks"][task]
+            k = episode_stiffness(task, int(meta["seed"]), int(result["episodes"]), int(meta["batch"]))
+            success = np.asarray(result["per_episode_success"], bool)
+            edges, which = stiffness_bins(k, *HIDDEN_STIFFNESS[task][1], args.bins)
+            cells = [f"{edges[b]:.0f}-{edges[b + 1]:.0f} N/m: {int(success[which == b].sum())}/{int((which == b).sum())}"
+                     for b in range(args.bins)]
+            print(f"{path} {task}: {int(success.sum())}/{len(success)};  " + ";  ".join(cells))
     return 0
 
 

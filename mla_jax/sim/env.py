@@ -147,8 +147,7 @@ class RigEnv:
     def reset(self, key: jax.Array) -> SimState:
         """A fresh episode from ``key`` (the task samples its initial condition)."""
         m, scene = self.mjx_model, self.scene
-        k_init, k_state = jax.random.split(key)
-        init: TaskInit = self.task.init(k_init, self.mj_model, scene)
+        init, k_state = self._task_init(key)
         qpos = jnp.asarray(init.qpos, jnp.float32)
         if qpos.shape != (self.mj_model.nq,):
             raise ValueError(f"task {self.task.name!r}: TaskInit.qpos has shape {qpos.shape}, model nq={self.mj_model.nq}")
@@ -166,6 +165,17 @@ class RigEnv:
             data=d, step=jnp.zeros((), jnp.int32), key=k_state, info=init.info,
             tactile=self._tactile(force), pad_force=force,
         )
+
+    def initial_info(self, key: jax.Array) -> dict:
+        """The task's ``info`` at the start of the episode ``reset(key)`` begins, physics not run:
+        its event trackers and any hidden per-episode parameter (e.g. press_stamp_hidden's
+        ``spring_stiffness``), so analyses can recover what each evaluated episode drew."""
+        return self._task_init(key)[0].info
+
+    def _task_init(self, key: jax.Array) -> tuple[TaskInit, jax.Array]:
+        """The task's initial condition for ``key`` and the key left for the episode's noise."""
+        k_init, k_state = jax.random.split(key)
+        return self.task.init(k_init, self.mj_model, self.scene), k_state
 
     def episode_model(self, info: dict) -> mjx.Model:
         """The MJX model one episode runs: the scene's, with the task's hidden physical parameters
