@@ -3,6 +3,7 @@
     python evaluate.py --checkpoint WORKDIR --tasks press_stamp,lift_fragile --episodes 20 --batch 8
     python evaluate.py --expert --tasks press_stamp --episodes 8          # the scripted experts
     python evaluate.py --expert --blind tactile --tasks wipe_board_hidden  # their touch-blind variants
+    python evaluate.py --expert --blind tactile --blind-rule offset --tasks press_stamp_hidden  # pressing by command
     python evaluate.py --checkpoint WORKDIR --tasks press_stamp --baseline  # + the Python-loop baseline
     python evaluate.py --checkpoint POST_WORKDIR --predictions 4 [--data DIR]  # next-keyframe figures
     python evaluate.py --checkpoint WORKDIR --tasks lift_fragile --execution keyframes [--keyframe-timeout 15]
@@ -60,6 +61,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--blind", choices=("tactile",), default=None,
                    help="with --expert: the touch-blind expert (its force decisions replaced by the nominal "
                         "episode's; tasks with hidden physics, mla_jax.sim.experts.BLIND_EXPERTS)")
+    p.add_argument("--blind-rule", choices=("depth", "offset"), default="depth",
+                   help="with --blind: what replaces the force rule: 'depth' holds the press depth right for the "
+                        "nominal episode; 'offset' commands the nominal press step for a fixed time (the rig's "
+                        "targets are relative to the measured pose, so a step loads the press through the arm's give)")
     p.add_argument("--probe", choices=PROBES, default=None,
                    help="a generalization probe applied to every episode (mla_jax.sim.probes)")
     p.add_argument("--tasks", default="", help="comma-separated task names (required unless --predictions)")
@@ -118,6 +123,8 @@ def parse_args(argv=None) -> argparse.Namespace:
         p.error(f"--noise-scale must be in [0, 1], got {args.noise_scale}")
     if args.blind and not args.expert:
         p.error("--blind needs --expert (it selects a scripted expert's variant)")
+    if args.blind_rule != "depth" and not args.blind:
+        p.error("--blind-rule needs --blind tactile")
     if args.expert and args.execution == "keyframes":
         p.error("--execution keyframes needs a checkpoint (the scripted experts act per step)")
     return args
@@ -138,7 +145,7 @@ def controller_for(args, task, env, batch: int,
     """The task's controller and its execution mode ('chunks' or 'keyframes'); ``bundle``: the
     policy (None with ``--expert``)."""
     if args.expert:
-        return rollout.expert_controller(env, blind=args.blind == "tactile"), "chunks"
+        return rollout.expert_controller(env, blind=args.blind_rule if args.blind == "tactile" else False), "chunks"
     from mla_jax.errors import ConfigError
     from mla_jax.training.checkpoints import CheckpointMismatchError
 
@@ -251,7 +258,8 @@ def main(argv=None) -> int:
     names = [t.strip() for t in args.tasks.split(",") if t.strip()]
     suffix = f"_probe_{args.probe}" if args.probe else ""
     out_dir = args.out or ((args.checkpoint / f"eval{suffix}") if args.checkpoint else pathlib.Path(
-        ("eval_expert_blind" if args.blind else "eval_expert") + suffix))
+        (f"eval_expert_blind{'_offset' if args.blind_rule == 'offset' else ''}" if args.blind else "eval_expert")
+        + suffix))
     if args.predictions:
         from mla_jax.evaluation import predictions
 
@@ -268,7 +276,7 @@ def main(argv=None) -> int:
         speeds[name] = speed
     meta = {
         "checkpoint": str(args.checkpoint) if args.checkpoint else (
-            "scripted expert, touch-blind" if args.blind else "scripted expert"),
+            f"scripted expert, touch-blind ({args.blind_rule} rule)" if args.blind else "scripted expert"),
         "episodes": args.episodes,
         "batch": args.batch,
         "seed": args.seed,

@@ -45,12 +45,19 @@ def test_evaluate_cli_report_recounts(tmp_path, capsys):
 def test_blind_expert_flag_is_checked():
     with pytest.raises(SystemExit):  # --blind selects an expert's variant
         evaluate.parse_args(["--checkpoint", "x", "--blind", "tactile", "--tasks", TASK])
-    assert evaluate.parse_args(["--expert", "--blind", "tactile", "--tasks", "wipe_board_hidden"]).blind == "tactile"
+    args = evaluate.parse_args(["--expert", "--blind", "tactile", "--tasks", "wipe_board_hidden"])
+    assert (args.blind, args.blind_rule) == ("tactile", "depth")
+    assert evaluate.parse_args(["--expert", "--blind", "tactile", "--blind-rule", "offset",
+                                "--tasks", "wipe_board_hidden"]).blind_rule == "offset"
+    with pytest.raises(SystemExit):  # a rule without --blind would silently run the touch expert
+        evaluate.parse_args(["--expert", "--blind-rule", "offset", "--tasks", "wipe_board_hidden"])
     from mla_jax.errors import UnknownNameError
 
     with pytest.raises(UnknownNameError, match="no touch-blind expert for task 'press_stamp'; tasks with one: "
                                                "press_stamp_hidden, wipe_board_hidden"):
         make_expert(make_env(get_task(TASK)), blind=True)
+    with pytest.raises(ValueError, match=r"blind='force': a touch-blind expert's rule is one of \('depth', 'offset'\)"):
+        make_expert(make_env(get_task("press_stamp_hidden")), blind="force")
 
 
 @pytest.fixture(scope="module")

@@ -4,6 +4,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
+from mujoco import mjx
 
 from mla_jax.geometry import unproject_depth
 from mla_jax.sim import control
@@ -205,3 +206,51 @@ def test_a_task_contact_cap_sizes_mjx_contacts_and_explicit_physics_overrides_it
     capped = make_env(capped_task)
     assert capped.scene.physics.max_contact_points == 6 and 6 == contacts(capped) < free
     assert contacts(make_env(capped_task, physics=PhysicsSpec())) == free  # an explicit spec wins
+
+
+def _tcp_at(env, qpos) -> np.ndarray:
+    """MuJoCo C forward kinematics: the tcp position of arm 0 at ``qpos``."""
+    data = mujoco.MjData(env.mj_model)
+    data.qpos[:] = qpos
+    mujoco.mj_kinematics(env.mj_model, data)
+    return data.site_xpos[env.scene.arms[0].tcp_site_id].copy()
+
+
+def test_ik_reference_measured_or_commanded_pose(env):
+    """An action's deltas add to the measured tcp pose ('measured') or to the pose of the servos'
+    joint targets ('command'), whose lead on the measured one is capped; MuJoCo C kinematics of
+    the joint targets the IK returns is the reference."""
+    m, arm = env.mj_model, env.scene.arms[0]
+    qadr = list(arm.joint_qpos_adr[:7])
+    home = np.asarray(env.scene.home_qpos)
+    data = mujoco.MjData(m)
+    data.qpos[:] = home
+    ik = jax.jit(lambda d, a, ref: control.ik_targets(env.mjx_model, d, env.scene.arms, a, reference=ref),
+                 static_argnums=2)
+    action = jnp.array([0.004, -0.003, -0.005, 0.0, 0.0, 0.0, 0.5])
+
+    def targets_tcp(joint_offset, ref):
+        data.ctrl[list(arm.arm_actuator_ids)] = home[qadr] + joint_offset
+        mujoco.mj_forward(m, data)
+        arm_t, _ = ik(mjx.put_data(m, data), action, ref)
+        q = home.copy()
+        q[qadr] = np.asarray(arm_t[0])
+        ctrl_q = home.copy()
+        ctrl_q[qadr] = home[qadr] + joint_offset
+        return _tcp_at(env, q), _tcp_at(env, ctrl_q)
+
+    measured = _tcp_at(env, home)
+    small = np.array([0.0, 0.01, 0.0, -0.01, 0.0, 0.0, 0.0])  # the command ~1 cm off the measured pose
+    got, commanded = targets_tcp(small, "measured")
+    assert 0.005 < np.linalg.norm(commanded - measured) < 0.02
+    np.testing.assert_allclose(got, measured + np.asarray(action[:3]), atol=1e-3)
+    got, _ = targets_tcp(small, "command")
+    np.testing.assert_allclose(got, commanded + np.asarray(action[:3]), atol=1e-3)
+    # a command 5+ cm ahead (a blocked arm) is drawn back to MAX_COMMAND_LEAD from the measured pose
+    got, commanded = targets_tcp(5 * small, "command")
+    lead = commanded - measured
+    assert np.linalg.norm(lead) > 0.04
+    want = measured + control.MAX_COMMAND_LEAD * lead / np.linalg.norm(lead) + np.asarray(action[:3])
+    np.testing.assert_allclose(got, want, atol=1.5e-3)
+    with pytest.raises(ValueError, match="reference must be one of"):
+        control.ik_targets(env.mjx_model, mjx.put_data(m, data), env.scene.arms, action, reference="target")

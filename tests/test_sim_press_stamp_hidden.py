@@ -1,7 +1,7 @@
 """press_stamp_hidden: a self-inking stamp whose spring's stiffness is hidden per episode. The
 scene per key is press_stamp's, the spring follows each episode's stiffness in C physics, a press
 counts only between the threshold and the smudge limit, and (slow) the task needs touch: the
-scripted expert that reads its pads succeeds where its touch-blind twin does not."""
+scripted expert that reads its pads succeeds where its touch-blind twins do not."""
 import copy
 
 import mla_jax  # noqa: F401
@@ -119,19 +119,22 @@ def test_the_spring_follows_each_episodes_stiffness_and_the_press_counts_between
     assert bool(task.success(clean, None)) and float(task.progress(clean, None)) == pytest.approx(1.0)
 
 
-@pytest.mark.slow  # two expert-rollout compiles and 200 episodes: ~10 min on 2 cores
-def test_hidden_spring_needs_touch_the_blind_expert_fails_where_the_touch_expert_succeeds():
-    """Reset keys 0..99: the touch expert (the press read from its pads' shear) >= 90 %; the
-    touch-blind one (the nominal spring's compression, exact poses) at least 30 points below,
-    failing on the softest and stiffest springs; the pads' reading tracks the press force."""
+@pytest.mark.slow  # three expert-rollout compiles and 300 episodes: ~15 min on 2 cores
+def test_hidden_spring_needs_touch_the_blind_experts_fail_where_the_touch_expert_succeeds():
+    """Reset keys 0..99: the touch expert (the press read from its pads' shear) >= 90 %; both
+    touch-blind ones at least 30 points below: the one pressing to the nominal spring's compression
+    (exact poses) fails on the softest and stiffest springs, the one stepping down by command for a
+    fixed time on the stiff ones (the task's actions add to the commanded pose, so a held step does
+    not settle at one force); the pads' reading tracks the press force."""
     from mla_jax.sim.experts import make_expert, make_expert_rollout
     from mla_jax.sim.experts import press_stamp as expert_mod
 
     env = env_lib.make_env(get_task("press_stamp_hidden"))
+    assert env.action_reference == "command"
     weight = float(env.mj_model.body_subtreemass[env.scene.object_body_ids["stamp"]]) * 9.81
     keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(100))
     rates, outcomes = {}, {}
-    for blind in (False, True):
+    for blind in (False, "depth", "offset"):
         run = make_expert_rollout(env, make_expert(env, blind=blind), env.task.episode_length, observe=False,
                                   render=False)
         succ, ks, gaps = [], [], []
@@ -146,11 +149,14 @@ def test_hidden_spring_needs_touch_the_blind_expert_fails_where_the_touch_expert
         if not blind:
             gaps = np.concatenate(gaps)
             assert np.median(gaps) < 0.1 and np.percentile(gaps, 90) < 0.5
-    blind_succ, ks = outcomes[True]
-    np.testing.assert_allclose(ks, outcomes[False][1])  # the same hidden springs for both
-    print(f"press_stamp_hidden: touch expert {rates[False]:.0%}, touch-blind {rates[True]:.0%} over 100 keys "
-          f"(blind upper 95% bound {wilson_interval(int(blind_succ.sum()), 100)[1]:.0%})")
+    for rule in ("depth", "offset"):
+        np.testing.assert_allclose(outcomes[rule][1], outcomes[False][1])  # the same hidden springs for all
+        print(f"press_stamp_hidden: touch expert {rates[False]:.0%}, touch-blind ({rule}) {rates[rule]:.0%} over 100 "
+              f"keys (blind upper 95% bound {wilson_interval(int(outcomes[rule][0].sum()), 100)[1]:.0%})")
+        assert rates[rule] <= rates[False] - 0.3
     assert rates[False] >= 0.9
-    assert rates[True] <= rates[False] - 0.3
     k_nom = expert_mod.NOMINAL_STIFFNESS
-    assert not blind_succ[ks < 0.5 * k_nom].any() and not blind_succ[ks > 2.0 * k_nom].any()
+    depth_succ, ks = outcomes["depth"]
+    assert not depth_succ[ks < 0.5 * k_nom].any() and not depth_succ[ks > 2.0 * k_nom].any()
+    offset_succ, _ = outcomes["offset"]
+    assert not offset_succ[ks > 2.0 * k_nom].any()

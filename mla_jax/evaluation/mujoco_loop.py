@@ -59,7 +59,7 @@ class _CSteppedEnv:
         self.observe = (jax.jit(lambda s: _add_axis(env.observe(s, render=controller.renders)))
                         if controller.observes else (lambda s: None))
         self.act = jax.jit(lambda c, s, o, k: controller.chunk(c, _add_axis(s), o, k))
-        self.ik = jax.jit(lambda d, a: control.ik_targets(mx, d, arms, a[0]))
+        self.ik = jax.jit(lambda d, a: control.ik_targets(mx, d, arms, a[0], reference=env.action_reference))
         self.pad_forces = jax.jit(lambda d: tactile_lib.pad_frame_forces(mx, d, pads, sites))
         self.finish = jax.jit(env.finish_step)  # the rig's own step tail, after C physics
         self.success, self.progress = jax.jit(env.success), jax.jit(env.progress)

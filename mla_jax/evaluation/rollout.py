@@ -264,9 +264,9 @@ def ensemble_chunks(chunk: jax.Array, previous: jax.Array, has_previous: jax.Arr
     return executed, (chunk.astype(jnp.float32), jnp.ones(has_previous.shape, bool))
 
 
-def expert_controller(env: RigEnv, *, blind: bool = False) -> Controller:
+def expert_controller(env: RigEnv, *, blind: bool | str = False) -> Controller:
     """The task's scripted expert (privileged state, no rendering needed) as a Controller;
-    ``blind``: its touch-blind variant (``mla_jax.sim.experts.make_expert``)."""
+    ``blind``: a touch-blind variant (``mla_jax.sim.experts.make_expert``: "depth" or "offset")."""
     from mla_jax.sim.experts import initial_expert_state, make_expert
 
     expert = make_expert(env, blind=blind)

@@ -17,7 +17,17 @@ Targets are clipped to the joint limits and fed to the arm's position servos.
 
 Since targets are relative to the measured pose, a zero action under load lets the arm sag a
 little further each step (about 0.5 mm per step holding half of a 1.5 kg box): experts that
-hold a load steer to absolute poses (see ``mla_jax.sim.experts.bimanual_lift``).
+hold a load steer to absolute poses (see ``mla_jax.sim.experts.bimanual_lift``). It also makes a
+steady step into a surface a force command: the servos settle where their give under the load
+equals the step, so the load is about the arm's stiffness times the step whatever gives on the
+other side (a 1-1.5 mm step holds 4-8 N on press_stamp_hidden's springs of 250 to 2000 N/m).
+
+``reference="command"`` (a task's ``action_reference``) adds the action to the commanded pose
+instead: the pose of the servos' current joint targets (``ctrl``), as a robot's Cartesian
+interface adds deltas to its desired pose. A held step then keeps pushing the command into the
+surface, and the load grows with what gives there: a press must be ended on what it feels. The
+command is kept within ``MAX_COMMAND_LEAD`` of the measured pose (a blocked arm does not wind up
+without bound).
 """
 from __future__ import annotations
 
@@ -34,6 +44,8 @@ MAX_DELTA_POS = 0.05  # metres per control step; larger commands are scaled down
 MAX_DELTA_ROT = 0.3  # radians per control step, per Euler angle
 IK_DAMPING = 0.05
 IK_ITERATIONS = 2
+MAX_COMMAND_LEAD = 0.02  # metres the commanded tcp may lead the measured one (reference="command")
+ACTION_REFERENCES = ("measured", "command")
 
 
 # The project's one Euler convention (extrinsic x-y-z, R = Rz Ry Rx), shared with the data side.
@@ -104,13 +116,17 @@ def _dls_step(m: mjx.Model, d: mjx.Data, arm: ArmInfo, p_target, r_target) -> ja
     return jac.T @ jnp.linalg.solve(jjt, err)
 
 
-def ik_targets(m: mjx.Model, d: mjx.Data, arms: Sequence[ArmInfo], action: jax.Array) -> tuple:
+def ik_targets(m: mjx.Model, d: mjx.Data, arms: Sequence[ArmInfo], action: jax.Array, *,
+               reference: str = "measured") -> tuple:
     """Joint position targets reaching each arm's commanded pose.
 
     Args:
       m, d: MJX model and data with kinematics up to date (as after ``mjx.step``).
       arms: the scene's ``ArmInfo`` per arm.
       action: f32[A*7], see the module docstring.
+      reference: what the action is added to: "measured", the tcp pose of ``d``; "command", the tcp
+        pose of the arm joints' current targets (``d.ctrl``), kept within ``MAX_COMMAND_LEAD``
+        of the measured position.
 
     Returns:
       ``(arm_targets f32[A, 7], finger_targets f32[A])`` in radians / metres.
@@ -118,17 +134,25 @@ def ik_targets(m: mjx.Model, d: mjx.Data, arms: Sequence[ArmInfo], action: jax.A
     num_arms = len(arms)
     if action.shape != (num_arms * 7,):
         raise ValueError(f"action must have shape ({num_arms * 7},) for {num_arms} arm(s), got {action.shape}")
+    if reference not in ACTION_REFERENCES:
+        raise ValueError(f"reference must be one of {ACTION_REFERENCES}, got {reference!r}")
     acts = clip_actions(action, num_arms).reshape(num_arms, 7)
-    goals = []
-    for arm, a in zip(arms, acts):
-        pos, mat = tcp_pose(d, arm)
-        goals.append((pos + a[:3], euler_xyz_to_mat(mat_to_euler_xyz(mat) + a[3:6])))
-
     qadr = [jnp.array(arm.joint_qpos_adr[:ARM_JOINTS]) for arm in arms]
     lo = [jnp.array([r[0] for r in arm.joint_range]) for arm in arms]
     hi = [jnp.array([r[1] for r in arm.joint_range]) for arm in arms]
-    qpos = d.qpos
-    dk = d
+    qpos, dk = d.qpos, d
+    if reference == "command":  # the posture the servos are driving to: its kinematics
+        for i, arm in enumerate(arms):
+            qpos = qpos.at[qadr[i]].set(d.ctrl[jnp.array(arm.arm_actuator_ids)])
+        dk = mjx.com_pos(m, mjx.kinematics(m, d.replace(qpos=qpos)))
+    goals = []
+    for arm, a in zip(arms, acts):
+        pos, mat = tcp_pose(dk, arm)
+        if reference == "command":
+            measured = tcp_pose(d, arm)[0]
+            lead = pos - measured
+            pos = measured + lead * jnp.minimum(1.0, MAX_COMMAND_LEAD / jnp.maximum(jnp.linalg.norm(lead), 1e-9))
+        goals.append((pos + a[:3], euler_xyz_to_mat(mat_to_euler_xyz(mat) + a[3:6])))
     for it in range(IK_ITERATIONS):
         if it > 0:
             # Re-linearise at the candidate posture (positions only; velocities are irrelevant).

@@ -122,6 +122,8 @@ class RigEnv:
         self.tactile_window = tactile_window
         self._pads = tactile_lib.arm_pad_ids(self.scene.arms)
         self.workspace = workspace
+        # what an action's deltas are added to (mla_jax.sim.control): the task's choice
+        self.action_reference = getattr(task, "action_reference", "measured")
 
     @property
     def num_arms(self) -> int:
@@ -193,7 +195,7 @@ class RigEnv:
         """One control step. action: f32[A*7] (see ``mla_jax.sim.control``)."""
         m, scene = self.episode_model(state.info), self.scene
         action = jnp.asarray(action, jnp.float32)
-        arm_t, finger_t = control.ik_targets(m, state.data, scene.arms, action)
+        arm_t, finger_t = control.ik_targets(m, state.data, scene.arms, action, reference=self.action_reference)
         d = control.apply_targets(state.data, scene.arms, arm_t, finger_t)
 
         def physics(d, _):

@@ -49,7 +49,9 @@ class Task(Protocol):
     physical parameters, sampled in ``init`` into ``info`` and kept there by ``update_info``),
     ``max_contact_points: int`` (none: MJX solves every contact its collision functions can
     emit; a cap keeps the deepest that many per step, see ``mla_jax.sim.scene.PhysicsSpec``:
-    for scenes with many candidate pairs of which few ever touch at once; MuJoCo C ignores it).
+    for scenes with many candidate pairs of which few ever touch at once; MuJoCo C ignores it),
+    ``action_reference: str`` ("measured": an action's deltas add to the measured tcp pose;
+    "command": to the commanded one, see ``mla_jax.sim.control``).
     """
 
     name: str

@@ -11,11 +11,13 @@ import importlib
 from mla_jax.errors import UnknownNameError
 
 from mla_jax.sim.experts.base import (  # noqa: F401  (the package's public API)
+    BLIND_RULES,
     ActionNoise,
     Expert,
     ExpertState,
     ExpertTrajectory,
     advance,
+    blind_rule,
     expert_episodes,
     initial_expert_state,
     make_expert_rollout,
@@ -43,16 +45,19 @@ EXPERT_MODULES = {
 BLIND_EXPERTS = ("press_stamp_hidden", "wipe_board_hidden")
 
 
-def make_expert(env, *, blind: bool = False) -> Expert:
-    """The scripted expert of ``env``'s task (looked up by the task's name). ``blind``: its
-    touch-blind variant (its force-triggered decisions replaced by the nominal episode's), which
-    measures how much the task needs touch; the tasks in ``BLIND_EXPERTS`` have one."""
+def make_expert(env, *, blind: bool | str = False) -> Expert:
+    """The scripted expert of ``env``'s task (looked up by the task's name). ``blind``: a touch-blind
+    variant (its force-triggered decisions replaced by the nominal episode's), which measures how
+    much the task needs touch; the tasks in ``BLIND_EXPERTS`` have them, one per rule in
+    ``BLIND_RULES`` ("depth", also ``True``: hold the nominal press depth; "offset": command the
+    nominal press step for a fixed time)."""
     name = env.task.name
     if name not in EXPERT_MODULES:
         raise UnknownNameError(f"no scripted expert for task {name!r}; experts exist for {sorted(EXPERT_MODULES)}")
     module = importlib.import_module(EXPERT_MODULES[name])
-    if not blind:
+    rule = blind_rule(blind)
+    if rule is None:
         return module.make_expert(env)
     if name not in BLIND_EXPERTS:
         raise UnknownNameError(f"no touch-blind expert for task {name!r}; tasks with one: {', '.join(BLIND_EXPERTS)}")
-    return module.make_expert(env, blind=True)
+    return module.make_expert(env, blind=rule)

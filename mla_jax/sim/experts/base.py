@@ -76,6 +76,24 @@ class Expert:
 wrap_angle = control.wrap_angle  # angle(s) wrapped to [-pi, pi)
 
 
+# The touch-blind variants of the hidden-physics tasks' experts, by how they replace the force
+# rule: "depth" holds the depth that is right for the nominal episode (from the exact poses);
+# "offset" commands the step that loads the nominal press through the arm's give (the rig's
+# targets are relative to the measured pose) for a fixed count of steps.
+BLIND_RULES = ("depth", "offset")
+
+
+def blind_rule(blind: bool | str) -> Optional[str]:
+    """``make_expert``'s ``blind`` argument as a rule name: None (the touch expert), "depth"
+    (also ``True``) or "offset"."""
+    if blind is False or blind is None:
+        return None
+    rule = "depth" if blind is True else blind
+    if rule not in BLIND_RULES:
+        raise ValueError(f"blind={blind!r}: a touch-blind expert's rule is one of {BLIND_RULES} (or True for 'depth')")
+    return rule
+
+
 def wrap_half(x: jax.Array) -> jax.Array:
     """Heading of a body with 2-fold symmetry (a rectangular handle) wrapped to [-pi/2, pi/2)."""
     return (x + jnp.pi / 2) % jnp.pi - jnp.pi / 2

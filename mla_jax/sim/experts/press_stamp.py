@@ -5,8 +5,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from mla_jax.sim.env import RigEnv, SimState
-from mla_jax.sim.experts.base import (Expert, ExpertState, advance, felt_press, initial_expert_state, move_action,
-                                      pinched, select, tcp, weaker_pad, wrap_angle, wrap_half)
+from mla_jax.sim.experts.base import (Expert, ExpertState, advance, blind_rule, felt_press, initial_expert_state,
+                                      move_action, pinched, select, tcp, weaker_pad, wrap_angle, wrap_half)
 from mla_jax.sim.tasks import press_stamp as task_mod
 from mla_jax.sim.tasks._common import body_yaw
 
@@ -43,16 +43,25 @@ BLIND_REACHED = 0.0015
 BLIND_HOLD = 3
 BLIND_TIMEOUT = 15
 BLIND_CLOSE_STEPS = 3
+# The offset twin (``blind="offset"``) presses by command instead: the rig's targets are relative to
+# the measured pose, so a steady downward step of OFFSET_STEP loads the press with about the arm's
+# servo stiffness times it, whatever the spring (the touch expert's steps end at 1-2 mm too). It
+# lowers at MAX_PRESS_STEP until the face is seen on the paper, then steps OFFSET_STEP for the rest
+# of OFFSET_STEPS press-phase steps (enough for the softest spring's 10 mm) and lifts.
+OFFSET_STEP = 0.0015
+OFFSET_STEPS = 20
 
 
-def make_expert(env: RigEnv, *, blind: bool = False) -> Expert:
+def make_expert(env: RigEnv, *, blind: bool | str = False) -> Expert:
     """Grasp the stamp's handle from above, carry it over the paper, lower it, press with a
     ramped downward command until the task's press event fires, lift it off.
 
     On ``press_stamp_hidden`` the press is read from the pads (the stamp's weight less their
-    shear along the fingertips) and stepped as above; ``blind`` (that task only): the touch-blind
-    variant, which presses to ``BLIND_COMPRESSION`` whatever the force."""
+    shear along the fingertips) and stepped as above; ``blind`` (that task only): a touch-blind
+    variant, ``"depth"`` (or True) pressing to ``BLIND_COMPRESSION`` whatever the force, ``"offset"``
+    stepping ``OFFSET_STEP`` down for a fixed count of steps."""
     hidden = bool(getattr(env.task, "hidden_physics", False))
+    rule = blind_rule(blind)
     if blind and not hidden:
         raise ValueError(f"{env.task.name}: the touch-blind expert needs the hidden spring (press_stamp_hidden)")
     names = ("above", "descend", "close", "lift", "transfer", "lower", "press", "lift_off", "done")
@@ -78,7 +87,11 @@ def make_expert(env: RigEnv, *, blind: bool = False) -> Expert:
         offset = pos - stamp  # stamp's place in the hand, once held
         over_paper = jnp.array([paper[0] + offset[0], paper[1] + offset[1], CARRY_Z])
         lower_z = pos[2] - (stamp[2] - paper_top - 0.01)
-        if blind:  # the face at the nominal compression: the stamp's origin under the paper's top
+        if rule == "offset":  # down by command once the face is seen on the paper, for a fixed time
+            on_paper = stamp[2] <= paper_top + 0.0005
+            press_z = pos[2] - jnp.where(on_paper, OFFSET_STEP, MAX_PRESS_STEP)
+            pressed = es.timer >= OFFSET_STEPS
+        elif blind:  # the face at the nominal compression: the stamp's origin under the paper's top
             depth_error = paper_top - BLIND_COMPRESSION - stamp[2]
             press_z = pos[2] + jnp.clip(depth_error, -MAX_PRESS_STEP, MAX_PRESS_STEP)
             pressed = ((jnp.abs(depth_error) < BLIND_REACHED) & (es.timer >= BLIND_HOLD)) | (es.timer >= BLIND_TIMEOUT)

@@ -6,8 +6,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from mla_jax.sim.env import RigEnv, SimState
-from mla_jax.sim.experts.base import (Expert, ExpertState, advance, felt_press, move_action, select, tcp, wrap_angle,
-                                      wrap_half)
+from mla_jax.sim.experts.base import (Expert, ExpertState, advance, blind_rule, felt_press, move_action, select, tcp,
+                                      wrap_angle, wrap_half)
 from mla_jax.sim.tasks import wipe_board as task_mod
 from mla_jax.sim.tasks._common import body_yaw
 
@@ -37,9 +37,17 @@ FELT_WEIGHT = task_mod.FELT_MASS * 9.81  # newtons the felt adds to its spring's
 # phase's 30-step timeout rather than on reaching the depth
 BLIND_SAG = 0.0008
 BLIND_COMPRESSION = (HIDDEN_WIPE_FORCE - task_mod.FELT_PRELOAD - FELT_WEIGHT) / NOMINAL_STIFFNESS + BLIND_SAG
+# The offset twin (``blind="offset"``) presses by command instead: the rig's targets are relative to
+# the measured pose, so a steady downward step loads the felt with about the arm's servo stiffness
+# times it, whatever the felt. OFFSET_DZ is the step the touch expert's rule settles at while wiping
+# (HIDDEN_GAIN x (HIDDEN_TARGET - the 4.4-4.7 N it holds)); the twin lowers at PRESS_STEP until the
+# felt is seen on the board, steps OFFSET_DZ for OFFSET_PRESS_STEPS press-phase steps, and wipes
+# stepping OFFSET_DZ down throughout.
+OFFSET_DZ = HIDDEN_GAIN * (HIDDEN_TARGET - 4.55)
+OFFSET_PRESS_STEPS = 15
 
 
-def make_expert(env: RigEnv, *, blind: bool = False) -> Expert:
+def make_expert(env: RigEnv, *, blind: bool | str = False) -> Expert:
     """Grasp the eraser's handle from above, carry it to the start of the row with the felt's
     long axis along the row, lower it to just above the board, press down in small steps until
     the felt force is inside the band, then wipe along the row at constant speed while a proportional
@@ -48,10 +56,12 @@ def make_expert(env: RigEnv, *, blind: bool = False) -> Expert:
     until every cell is cleared; lift.
 
     On ``wipe_board_hidden`` the press steps and the rule's gain are set for the range of felt
-    stiffnesses (``HIDDEN_GAIN``). ``blind`` (that task only): the touch-blind variant, whose
-    force decisions are replaced by the nominal felt's: it presses to ``BLIND_COMPRESSION`` and
-    holds that height while wiping, whatever the force."""
+    stiffnesses (``HIDDEN_GAIN``). ``blind`` (that task only): a touch-blind variant, whose
+    force decisions are replaced by the nominal felt's: ``"depth"`` (or True) presses to
+    ``BLIND_COMPRESSION`` and holds that height while wiping, ``"offset"`` steps ``OFFSET_DZ``
+    down from first contact on, whatever the force."""
     hidden = bool(getattr(env.task, "hidden_physics", False))
+    rule = blind_rule(blind)
     if blind and not hidden:
         raise ValueError(f"{env.task.name}: the touch-blind expert needs the hidden-stiffness felt (wipe_board_hidden)")
     low = env.task.force_band[0]
@@ -88,7 +98,12 @@ def make_expert(env: RigEnv, *, blind: bool = False) -> Expert:
         start_xy = centre - axis * PASS_END + offset
         end_xy = centre + direction * axis * PASS_END + offset
         lower_z = pos[2] - (felt_z - task.board_top(d) - 0.008)  # felt 8 mm above the board
-        if blind:  # hold the felt at the nominal compression: the eraser's origin under the board's top
+        if rule == "offset":  # down by command from the felt's first contact seen on the board
+            on_board = felt_z <= task.board_top(d) + 0.0005
+            dz = -OFFSET_DZ
+            press_dz = jnp.where(on_board, -OFFSET_DZ, -PRESS_STEP)
+            pressed = es.timer >= OFFSET_PRESS_STEPS
+        elif blind:  # hold the felt at the nominal compression: the eraser's origin under the board's top
             depth_error = task.board_top(d) - BLIND_COMPRESSION - eraser[2]
             dz = jnp.clip(depth_error, -0.004, 0.004)
             press_dz = jnp.clip(depth_error, -PRESS_STEP, PRESS_STEP)

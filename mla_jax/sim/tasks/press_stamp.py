@@ -90,6 +90,10 @@ class PressStamp(BoundTask):
             self.name = "press_stamp_hidden"
             self.press_threshold, self.smudge_force = HIDDEN_PRESS_BAND
             self.episode_length = 130  # a soft spring takes more press steps
+            # actions add to the commanded pose: with deltas on the measured pose a held 1-1.5 mm
+            # step loads any of these springs to 4-8 N through the arm's give, and a touch-blind
+            # press by command succeeded 97 / 100 (mla_jax.sim.control)
+            self.action_reference = "command"
             self.objects = _sprung_fragment(self._object_specs())
         else:
             self.objects = self._object_specs()
