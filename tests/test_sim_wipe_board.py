@@ -350,8 +350,10 @@ def test_expert_success_rate_over_100_episodes():
 @pytest.mark.slow  # two expert-rollout compiles and 200 episodes: ~10 min on 2 cores
 def test_hidden_stiffness_needs_touch_the_blind_expert_fails_where_the_touch_expert_succeeds():
     """wipe_board_hidden over reset keys 0..99: the touch expert (its force read from the pads'
-    shear) >= 90 %; the touch-blind one (the nominal felt's compression, exact poses) at least 30
-    points below; the pads' reading tracks the felt/board force while wiping."""
+    shear) >= 90 %; the depth touch-blind twin (the nominal felt's compression, exact poses) at
+    least 30 points below; the pads' reading tracks the felt/board force while wiping. (The offset
+    twin, pressing by a held command step, wipes 100 / 100 fresh keys: README, "Tasks that need
+    touch".)"""
     from mla_jax.sim.experts import make_expert as make_task_expert
     from mla_jax.sim.experts import wipe_board as expert_mod
 
