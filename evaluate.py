@@ -63,8 +63,8 @@ def parse_args(argv=None) -> argparse.Namespace:
                         "episode's; tasks with hidden physics, mla_jax.sim.experts.BLIND_EXPERTS)")
     p.add_argument("--blind-rule", choices=("depth", "offset"), default="depth",
                    help="with --blind: what replaces the force rule: 'depth' holds the press depth right for the "
-                        "nominal episode; 'offset' commands the nominal press step for a fixed time (the rig's "
-                        "targets are relative to the measured pose, so a step loads the press through the arm's give)")
+                        "nominal episode; 'offset' commands a fixed press step for a fixed time (with actions on "
+                        "the measured pose a held step sets the force through the arm's give)")
     p.add_argument("--probe", choices=PROBES, default=None,
                    help="a generalization probe applied to every episode (mla_jax.sim.probes)")
     p.add_argument("--tasks", default="", help="comma-separated task names (required unless --predictions)")

@@ -78,8 +78,9 @@ wrap_angle = control.wrap_angle  # angle(s) wrapped to [-pi, pi)
 
 # The touch-blind variants of the hidden-physics tasks' experts, by how they replace the force
 # rule: "depth" holds the depth that is right for the nominal episode (from the exact poses);
-# "offset" commands the step that loads the nominal press through the arm's give (the rig's
-# targets are relative to the measured pose) for a fixed count of steps.
+# "offset" lowers until the contact is seen and then commands a fixed step for a fixed count of
+# steps (with actions on the measured pose, a step loads the press through the arm's give whatever
+# the stiffness; see mla_jax.sim.control).
 BLIND_RULES = ("depth", "offset")
 
 

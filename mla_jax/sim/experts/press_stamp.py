@@ -43,11 +43,12 @@ BLIND_REACHED = 0.0015
 BLIND_HOLD = 3
 BLIND_TIMEOUT = 15
 BLIND_CLOSE_STEPS = 3
-# The offset twin (``blind="offset"``) presses by command instead: the rig's targets are relative to
-# the measured pose, so a steady downward step of OFFSET_STEP loads the press with about the arm's
-# servo stiffness times it, whatever the spring (the touch expert's steps end at 1-2 mm too). It
-# lowers at MAX_PRESS_STEP until the face is seen on the paper, then steps OFFSET_STEP for the rest
-# of OFFSET_STEPS press-phase steps (enough for the softest spring's 10 mm) and lifts.
+# The offset twin (``blind="offset"``) presses by command instead: it lowers at MAX_PRESS_STEP until
+# the face is seen on the paper, then steps OFFSET_STEP for the rest of OFFSET_STEPS press-phase
+# steps (enough for the softest spring's 10 mm) and lifts. With actions on the measured pose a held
+# step loads the press with about the arm's servo stiffness times it, whatever the spring (the
+# touch expert's steps end at 1-2 mm too): it pressed 97 / 100. On the commanded pose, the task's
+# reference (mla_jax.sim.control), the load grows with the spring's stiffness times the travel.
 OFFSET_STEP = 0.0015
 OFFSET_STEPS = 20
 

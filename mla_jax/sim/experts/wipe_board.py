@@ -37,13 +37,14 @@ FELT_WEIGHT = task_mod.FELT_MASS * 9.81  # newtons the felt adds to its spring's
 # phase's 30-step timeout rather than on reaching the depth
 BLIND_SAG = 0.0008
 BLIND_COMPRESSION = (HIDDEN_WIPE_FORCE - task_mod.FELT_PRELOAD - FELT_WEIGHT) / NOMINAL_STIFFNESS + BLIND_SAG
-# The offset twin (``blind="offset"``) presses by command instead: the rig's targets are relative to
-# the measured pose, so a steady downward step loads the felt with about the arm's servo stiffness
+# The offset twin (``blind="offset"``) presses by command instead: the task's actions add to the
+# measured pose, so a steady downward step loads the felt with about the arm's servo stiffness
 # times it, whatever the felt. OFFSET_DZ is the step the touch expert's rule settles at while wiping
-# (HIDDEN_GAIN x (HIDDEN_TARGET - the 4.4-4.7 N it holds)); the twin lowers at PRESS_STEP until the
+# (HIDDEN_GAIN x (HIDDEN_TARGET - the force it holds)); the twin lowers at PRESS_STEP until the
 # felt is seen on the board, steps OFFSET_DZ for OFFSET_PRESS_STEPS press-phase steps, and wipes
 # stepping OFFSET_DZ down throughout.
-OFFSET_DZ = HIDDEN_GAIN * (HIDDEN_TARGET - 4.55)
+HELD_WIPE_FORCE = 4.55  # newtons the touch expert's rule holds while wiping (4.4-4.7 over 16 keys)
+OFFSET_DZ = HIDDEN_GAIN * (HIDDEN_TARGET - HELD_WIPE_FORCE)
 OFFSET_PRESS_STEPS = 15
 
 
