@@ -50,6 +50,7 @@ from mla_jax.errors import report_user_errors
 from mla_jax.evaluation import report as report_lib
 from mla_jax.evaluation import rollout, video
 from mla_jax.model import diffusion
+from mla_jax.sim.experts.base import BLIND_RULES
 from mla_jax.sim.probes import PROBES
 
 
@@ -61,7 +62,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--blind", choices=("tactile",), default=None,
                    help="with --expert: the touch-blind expert (its force decisions replaced by the nominal "
                         "episode's; tasks with hidden physics, mla_jax.sim.experts.BLIND_EXPERTS)")
-    p.add_argument("--blind-rule", choices=("depth", "offset"), default="depth",
+    p.add_argument("--blind-rule", choices=BLIND_RULES, default="depth",
                    help="with --blind: what replaces the force rule: 'depth' holds the press depth right for the "
                         "nominal episode; 'offset' commands a fixed press step for a fixed time (with actions on "
                         "the measured pose a held step sets the force through the arm's give)")

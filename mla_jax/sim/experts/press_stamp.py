@@ -63,7 +63,7 @@ def make_expert(env: RigEnv, *, blind: bool | str = False) -> Expert:
     stepping ``OFFSET_STEP`` down for a fixed count of steps."""
     hidden = bool(getattr(env.task, "hidden_physics", False))
     rule = blind_rule(blind)
-    if blind and not hidden:
+    if rule is not None and not hidden:
         raise ValueError(f"{env.task.name}: the touch-blind expert needs the hidden spring (press_stamp_hidden)")
     names = ("above", "descend", "close", "lift", "transfer", "lower", "press", "lift_off", "done")
     arm = env.scene.arms[0]
@@ -79,7 +79,7 @@ def make_expert(env: RigEnv, *, blind: bool | str = False) -> Expert:
         grasp = stamp + d.xmat[stamp_id].reshape(3, 3)[:, 2] * task_mod.GRASP_HEIGHT
         yaw = wrap_half(body_yaw(d, stamp_id))
         # the touch-blind twin closes for the steps the touch expert's grip takes to settle
-        if blind:
+        if rule is not None:
             gripped = es.timer >= BLIND_CLOSE_STEPS
         else:
             gripped = weaker_pad(sim) >= GRIP_FORCE
@@ -92,7 +92,7 @@ def make_expert(env: RigEnv, *, blind: bool | str = False) -> Expert:
             on_paper = stamp[2] <= paper_top + 0.0005
             press_z = pos[2] - jnp.where(on_paper, OFFSET_STEP, MAX_PRESS_STEP)
             pressed = es.timer >= OFFSET_STEPS
-        elif blind:  # the face at the nominal compression: the stamp's origin under the paper's top
+        elif rule == "depth":  # the face at the nominal compression: the stamp's origin under the paper's top
             depth_error = paper_top - BLIND_COMPRESSION - stamp[2]
             press_z = pos[2] + jnp.clip(depth_error, -MAX_PRESS_STEP, MAX_PRESS_STEP)
             pressed = ((jnp.abs(depth_error) < BLIND_REACHED) & (es.timer >= BLIND_HOLD)) | (es.timer >= BLIND_TIMEOUT)

@@ -63,7 +63,7 @@ def make_expert(env: RigEnv, *, blind: bool | str = False) -> Expert:
     down from first contact on, whatever the force."""
     hidden = bool(getattr(env.task, "hidden_physics", False))
     rule = blind_rule(blind)
-    if blind and not hidden:
+    if rule is not None and not hidden:
         raise ValueError(f"{env.task.name}: the touch-blind expert needs the hidden-stiffness felt (wipe_board_hidden)")
     low = env.task.force_band[0]
     # newtons: the eraser hangs from the pads by its weight; pressing takes that off them
@@ -104,7 +104,7 @@ def make_expert(env: RigEnv, *, blind: bool | str = False) -> Expert:
             dz = -OFFSET_DZ
             press_dz = jnp.where(on_board, -OFFSET_DZ, -PRESS_STEP)
             pressed = es.timer >= OFFSET_PRESS_STEPS
-        elif blind:  # hold the felt at the nominal compression: the eraser's origin under the board's top
+        elif rule == "depth":  # hold the felt at the nominal compression: the eraser's origin under the board's top
             depth_error = task.board_top(d) - BLIND_COMPRESSION - eraser[2]
             dz = jnp.clip(depth_error, -0.004, 0.004)
             press_dz = jnp.clip(depth_error, -PRESS_STEP, PRESS_STEP)
