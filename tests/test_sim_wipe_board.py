@@ -232,6 +232,56 @@ def test_hidden_variant_keeps_the_scene_and_draws_a_felt_stiffness_per_key(rig, 
     assert set(task.physics(model, a.info)) == {"geom_rgba"}  # the nominal task's: only the cells' colours
 
 
+def _pushed_up_the_grip(task, push, seconds=2.0):
+    """MuJoCo C: the eraser pinched at the home posture (the gripper closed, gravity on), pushed up
+    by ``push`` newtons from t = 1 s. -> (mm the handle slid up the grip in the last second, the
+    newtons the lip presses on the pads at the end)"""
+    env = env_lib.make_env(task)
+    m, arm = env.mj_model, env.scene.arms[0]
+    d = mujoco.MjData(m)
+    d.qpos[:] = env.scene.home_qpos
+    for i, a in enumerate(arm.arm_actuator_ids):
+        d.ctrl[a] = d.qpos[arm.joint_qpos_adr[i]]
+    d.ctrl[arm.gripper_actuator_id] = 0.0
+    mujoco.mj_forward(m, d)
+    tcp, eraser = m.site("arm0_tcp").id, m.body("eraser").id
+    adr = task.ids["eraser_adr"]
+    d.qpos[adr:adr + 3] = d.site_xpos[tcp] - np.array([0.0, 0.0, wipe_board.GRASP_HEIGHT])
+    d.qpos[adr + 3:adr + 7] = (1.0, 0.0, 0.0, 0.0)
+    mujoco.mj_forward(m, d)
+    rel = lambda: d.xpos[eraser, 2] - d.site_xpos[tcp, 2]
+    steps = int(round(1.0 / m.opt.timestep))
+    for _ in range(steps):
+        mujoco.mj_step(m, d)
+    d.xfrc_applied[eraser, 2] = push
+    for _ in range(int(round((seconds - 1.0) / m.opt.timestep)) - steps):
+        mujoco.mj_step(m, d)
+    before = rel()
+    for _ in range(steps):
+        mujoco.mj_step(m, d)
+    pads = {arm.left_pad_geom_id, arm.right_pad_geom_id}
+    lip = int(m.geom("eraser_lip").id) if task.hidden_physics else -1
+    on_pads = 0.0
+    for c in range(d.ncon):
+        con = d.contact[c]
+        if lip in (con.geom1, con.geom2) and ({int(con.geom1), int(con.geom2)} & pads):
+            f = np.zeros(6)
+            mujoco.mj_contactForce(m, d, c, f)
+            on_pads += f[0]
+    return (rel() - before) * 1e3, on_pads
+
+
+def test_hidden_eraser_lip_stops_the_handle_sliding_up_the_grip_on_the_pads():
+    """Pushed up at 6 N (the top of the band), the base eraser's handle keeps creeping up the
+    pinch (soft-contact friction: mm/s); wipe_board_hidden's stops within 3 s on its lip, and
+    the lip then bears on the pads (so the pads' readings include the push)."""
+    base_slide, _ = _pushed_up_the_grip(WipeBoard(), 6.0, seconds=3.0)
+    lip_slide, lip_force = _pushed_up_the_grip(WipeBoard(hidden_physics=True), 6.0, seconds=3.0)
+    assert base_slide > 3.0  # mm in a second
+    assert abs(lip_slide) < 0.2
+    assert lip_force > 1.0  # newtons of the push on the pads' bottom edges
+
+
 def test_wiped_cells_fade_to_the_board_in_the_camera():
     """The episode model's cell colours follow the wipe steps, and the camera sees them: a cleared
     cell's pixels are the board's, a marked one's stay dark, a cell wiped one step of three lies
@@ -347,20 +397,20 @@ def test_expert_success_rate_over_100_episodes():
     assert np.max(peak) < wipe_board.SCRATCH_FORCE
 
 
-@pytest.mark.slow  # two expert-rollout compiles and 200 episodes: ~10 min on 2 cores
-def test_hidden_stiffness_needs_touch_the_blind_expert_fails_where_the_touch_expert_succeeds():
+@pytest.mark.slow  # three expert-rollout compiles and 300 episodes: ~15 min on 2 cores
+def test_hidden_stiffness_needs_touch_the_blind_experts_fail_where_the_touch_expert_succeeds():
     """wipe_board_hidden over reset keys 0..99: the touch expert (its force read from the pads'
-    shear) >= 90 %; the depth touch-blind twin (the nominal felt's compression, exact poses) at
-    least 30 points below; the pads' reading tracks the felt/board force while wiping. (The offset
-    twin, pressing by a held command step, wipes 100 / 100 fresh keys: README, "Tasks that need
-    touch".)"""
+    shear) >= 90 %; both touch-blind twins (depth: the nominal felt's compression from exact
+    poses; offset: the nominal felt's press command from first contact) at least 30 points below;
+    the pads' reading tracks the felt/board force while wiping."""
     from mla_jax.sim.experts import make_expert as make_task_expert
     from mla_jax.sim.experts import wipe_board as expert_mod
 
     env = env_lib.make_env(get_task("wipe_board_hidden"))
+    assert env.action_reference == "command"
     keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(100))
-    rates, stiffness = {}, None
-    for blind in (False, True):
+    rates, outcomes = {}, {}
+    for blind in (False, "depth", "offset"):
         run = make_expert_rollout(env, make_task_expert(env, blind=blind), env.task.episode_length, observe=False,
                                   render=False)
         succ, force, est, wiping, ks = [], [], [], [], []
@@ -374,19 +424,19 @@ def test_hidden_stiffness_needs_touch_the_blind_expert_fails_where_the_touch_exp
                        - tac[:, :, 0, 4] - tac[:, :, 0, 10])
             wiping.append(np.asarray(traj.phase) == 7)
         rates[blind] = float(np.mean(succ))
-        stiffness = np.asarray(ks) if stiffness is None else stiffness
-        np.testing.assert_allclose(ks, stiffness)  # the same hidden felts for both
+        outcomes[blind] = np.asarray(succ), np.asarray(ks)
         if not blind:
             f, e, w = (np.concatenate(x) for x in (force, est, wiping))
             assert np.median(np.abs(f[w] - e[w])) < 0.05 and np.percentile(np.abs(f[w] - e[w]), 95) < 0.3
             lo, hi = wipe_board.HIDDEN_FORCE_BAND
             assert lo + 0.5 < np.median(f[w]) < hi - 0.5
-        else:
-            blind_succ = np.asarray(succ)
-    print(f"wipe_board_hidden: touch expert {rates[False]:.0%}, touch-blind {rates[True]:.0%} over 100 keys "
-          f"(blind upper 95% bound {wilson_interval(int(blind_succ.sum()), 100)[1]:.0%})")
     assert rates[False] >= 0.9
-    assert rates[True] <= rates[False] - 0.3
-    # the blind expert fails at both ends of the range: too light on soft felts, too hard on stiff
     k_nom = expert_mod.NOMINAL_STIFFNESS
-    assert not blind_succ[stiffness < 0.5 * k_nom].any() and not blind_succ[stiffness > 1.7 * k_nom].any()
+    for rule in ("depth", "offset"):
+        blind_succ, ks = outcomes[rule]
+        np.testing.assert_allclose(ks, outcomes[False][1])  # the same hidden felts for all
+        print(f"wipe_board_hidden: touch expert {rates[False]:.0%}, touch-blind ({rule}) {rates[rule]:.0%} over 100 "
+              f"keys (blind upper 95% bound {wilson_interval(int(blind_succ.sum()), 100)[1]:.0%})")
+        assert rates[rule] <= rates[False] - 0.3
+        # a press set for the nominal felt fails on the stiffest felts (too hard)
+        assert not blind_succ[ks > 2.0 * k_nom].any()

@@ -26,26 +26,33 @@ PRESS_STEP = 0.003  # metres per control step while pressing (about 1.8 N of fel
 NOMINAL_STIFFNESS = float(np.sqrt(task_mod.HIDDEN_FELT_STIFFNESS[0] * task_mod.HIDDEN_FELT_STIFFNESS[1]))
 HIDDEN_GAIN = 0.4 / NOMINAL_STIFFNESS
 HIDDEN_WIPE_FORCE = 0.5 * sum(task_mod.HIDDEN_FORCE_BAND)  # newtons: the band's middle
-# The rule's target: at this gain the hand's give under load leaves the force under it (4.4-4.7 N
-# held for 6.3 N over 16 keys of 300-2250 N/m, the stiffer felts lower)
-HIDDEN_TARGET = HIDDEN_WIPE_FORCE + 1.3
+# The rule's target. On the commanded reference (the task's) the rule integrates, so it holds its
+# target: the band's middle. On the measured reference the hand's give under load left the force
+# under the target (4.4-4.7 N held for 6.3 N over 16 keys of 300-2250 N/m, the stiffer felts
+# lower), so it aimed 1.3 N higher.
+MEASURED_TARGET_OFFSET = 1.3
 FELT_WEIGHT = task_mod.FELT_MASS * 9.81  # newtons the felt adds to its spring's force on the board
 # The touch-blind expert presses the felt to the compression that gives HIDDEN_WIPE_FORCE on the
-# nominal felt and holds that height (from the exact poses of the board and the eraser); its
-# height rule, too, settles short under load, by ~0.8 mm (3.3-3.5 mm held for 4.25 mm asked,
-# over 16 keys), which the aim includes; that offset stays, so its press phase ends at the
-# phase's 30-step timeout rather than on reaching the depth
-BLIND_SAG = 0.0008
-BLIND_COMPRESSION = (HIDDEN_WIPE_FORCE - task_mod.FELT_PRELOAD - FELT_WEIGHT) / NOMINAL_STIFFNESS + BLIND_SAG
-# The offset twin (``blind="offset"``) presses by command instead: the task's actions add to the
-# measured pose, so a steady downward step loads the felt with about the arm's servo stiffness
-# times it, whatever the felt. OFFSET_DZ is the step the touch expert's rule settles at while wiping
-# (HIDDEN_GAIN x (HIDDEN_TARGET - the force it holds)); the twin lowers at PRESS_STEP until the
-# felt is seen on the board, steps OFFSET_DZ for OFFSET_PRESS_STEPS press-phase steps, and wipes
-# stepping OFFSET_DZ down throughout.
-HELD_WIPE_FORCE = 4.55  # newtons the touch expert's rule holds while wiping (4.4-4.7 over 16 keys)
-OFFSET_DZ = HIDDEN_GAIN * (HIDDEN_TARGET - HELD_WIPE_FORCE)
-OFFSET_PRESS_STEPS = 15
+# nominal felt and holds that height (from the exact poses of the board and the eraser). On the
+# commanded reference its height rule integrates and reaches that depth (4.9-5.3 mm held with the
+# sag below added, over 12 keys); on the measured one it settled short under load, by ~0.8 mm
+# (3.3-3.5 mm held for 4.25 mm asked, over 16 keys), which its aim there included, and its press
+# phase ended at the phase's 30-step timeout rather than on reaching the depth.
+BLIND_SAG = 0.0008  # metres, the measured reference only
+BLIND_COMPRESSION = (HIDDEN_WIPE_FORCE - task_mod.FELT_PRELOAD - FELT_WEIGHT) / NOMINAL_STIFFNESS
+# The offset twin (``blind="offset"``) presses by command instead: it lowers at PRESS_STEP until the
+# felt is seen on the board, then steps OFFSET_DZ down for OFFSET_PRESS_STEPS press-phase steps
+# and wipes holding that command. OFFSET_DZ x OFFSET_PRESS_STEPS is the command the touch expert
+# adds after first contact to hold the band's middle on the nominal felt: the handle's slide onto
+# its lip (~4.7 mm), the nominal compression (4.2 mm) and the arm's give under the load (~2.7 mm):
+# 10.5 to 19.3 mm over 336-1514 N/m at 6 N (12 keys), so about 11.5 mm at 5 N on 849 N/m.
+OFFSET_DZ = 0.0007
+OFFSET_PRESS_STEPS = 10
+# On the measured reference (the task's before its lip and commanded reference) a steady step was
+# a force command, so this twin stepped down throughout, by the step the touch rule settled at
+# while wiping (HIDDEN_GAIN x (target - the 4.55 N it held)): it wiped 100 of 100 episodes.
+MEASURED_OFFSET_DZ = HIDDEN_GAIN * (HIDDEN_WIPE_FORCE + MEASURED_TARGET_OFFSET - 4.55)
+MEASURED_OFFSET_PRESS_STEPS = 15
 
 
 def make_expert(env: RigEnv, *, blind: bool | str = False) -> Expert:
@@ -60,7 +67,8 @@ def make_expert(env: RigEnv, *, blind: bool | str = False) -> Expert:
     stiffnesses (``HIDDEN_GAIN``). ``blind`` (that task only): a touch-blind variant, whose
     force decisions are replaced by the nominal felt's: ``"depth"`` (or True) presses to
     ``BLIND_COMPRESSION`` and holds that height while wiping, ``"offset"`` steps ``OFFSET_DZ``
-    down from first contact on, whatever the force."""
+    down for ``OFFSET_PRESS_STEPS`` steps from first contact and then holds that command while
+    wiping, whatever the force (on the measured reference: steps down throughout)."""
     hidden = bool(getattr(env.task, "hidden_physics", False))
     rule = blind_rule(blind)
     if rule is not None and not hidden:
@@ -68,7 +76,12 @@ def make_expert(env: RigEnv, *, blind: bool | str = False) -> Expert:
     low = env.task.force_band[0]
     # newtons: the eraser hangs from the pads by its weight; pressing takes that off them
     eraser_weight = float(env.mj_model.body_subtreemass[env.scene.object_body_ids["eraser"]]) * 9.81
-    force_target, gain = (HIDDEN_TARGET, HIDDEN_GAIN) if hidden else (FORCE_TARGET, FORCE_GAIN)
+    commanded = env.action_reference == "command"
+    hidden_target = HIDDEN_WIPE_FORCE + (0.0 if commanded else MEASURED_TARGET_OFFSET)
+    force_target, gain = (hidden_target, HIDDEN_GAIN) if hidden else (FORCE_TARGET, FORCE_GAIN)
+    blind_compression = BLIND_COMPRESSION + (0.0 if commanded else BLIND_SAG)
+    offset_dz, offset_steps = (OFFSET_DZ, OFFSET_PRESS_STEPS) if commanded else (MEASURED_OFFSET_DZ,
+                                                                                  MEASURED_OFFSET_PRESS_STEPS)
     names = ("above", "descend", "close", "lift", "transfer", "lower", "press", "wipe", "lift_off", "done")
     task = env.task
     arm = env.scene.arms[0]
@@ -101,11 +114,12 @@ def make_expert(env: RigEnv, *, blind: bool | str = False) -> Expert:
         lower_z = pos[2] - (felt_z - task.board_top(d) - 0.008)  # felt 8 mm above the board
         if rule == "offset":  # down by command from the felt's first contact seen on the board
             on_board = felt_z <= task.board_top(d) + 0.0005
-            dz = -OFFSET_DZ
-            press_dz = jnp.where(on_board, -OFFSET_DZ, -PRESS_STEP)
-            pressed = es.timer >= OFFSET_PRESS_STEPS
+            dz = 0.0 if commanded else -offset_dz  # commanded: hold the pressed command while wiping
+            press_dz = jnp.where(on_board, -offset_dz, -PRESS_STEP)
+            # commanded: count the steps on the board (memory[2]); measured: the press phase's steps
+            pressed = (es.memory[2] if commanded else es.timer) >= offset_steps
         elif rule == "depth":  # hold the felt at the nominal compression: the eraser's origin under the board's top
-            depth_error = task.board_top(d) - BLIND_COMPRESSION - eraser[2]
+            depth_error = task.board_top(d) - blind_compression - eraser[2]
             dz = jnp.clip(depth_error, -0.004, 0.004)
             press_dz = jnp.clip(depth_error, -PRESS_STEP, PRESS_STEP)
             pressed = jnp.abs(depth_error) < 0.0005
@@ -160,6 +174,8 @@ def make_expert(env: RigEnv, *, blind: bool | str = False) -> Expert:
             pos, rpy, target, jnp.array([0.0, 0.0, target_yaw]), select(es.phase, grips), select(es.phase, speeds)
         )
         memory = es.memory.at[0].set(jnp.where(es.phase <= 1, grasp_yaw, es.memory[0])).at[1].set(direction)
+        if rule == "offset":
+            memory = memory.at[2].add(((es.phase == 6) & on_board).astype(jnp.float32))
         return action, advance(es, select(es.phase, exits), memory)
 
     return Expert(act=act, num_phases=len(names), phase_names=names)

@@ -69,6 +69,18 @@ range of 2.4x at best (the band's ratio of spring forces), a third of the range 
 the press force must be read while pressing, as the pads' shear carries it. ``info`` holds the
 episode's ``felt_stiffness``; ``physics`` gives the MJX model fields that make the felt that
 stiff (``RigEnv.episode_model``).
+
+Two more changes make the force something only touch can set. The variant's actions add to the
+commanded pose (``action_reference = "command"``, see ``mla_jax.sim.control``), so a held
+downward step keeps loading the felt by its stiffness times the travel instead of settling at a
+force the arm's stiffness sets. And its handle has a lip (``eraser_lip``, 2.5 mm proud of the
+pinched faces, ``LIP_CLEARANCE`` under the pads' bottom edges at the grasp): without it the
+handle slid up the grip under the press, at a speed the press force set (soft-contact creep, in
+MuJoCo C 3 mm/s at 3 N and 7 mm/s at 6 N up the pinched handle), so any steady descent held one
+force, whatever the felt, and a touch-blind press at 1.3 mm a step wiped 50 of 50 episodes. With
+the lip the handle slides about 4.5 mm (from hanging on the knob) and then stops on the pads'
+bottom edges, which carry the rest of the press: that contact is on the pads, so the touch
+reading (their force along the fingertips) still includes it.
 """
 from __future__ import annotations
 
@@ -106,6 +118,13 @@ KNOB_HALF = (0.03, 0.012, 0.006)
 HANDLE_Z = 2 * FELT_HALF[2] + HANDLE_HALF[2]  # handle centre above the eraser origin
 KNOB_Z = HANDLE_Z + HANDLE_HALF[2] + KNOB_HALF[2]
 GRASP_HEIGHT = HANDLE_Z + HANDLE_HALF[2] - 0.013  # tcp height above the origin (pad tops 3 mm under the knob)
+# wipe_board_hidden's handle has a lip under the pads (see the module docstring): its top face
+# LIP_CLEARANCE under the pads' bottom edges at the grasp, overhanging the handle's pinched faces
+# by LIP_HALF[0] - HANDLE_HALF[0] (the pads are 4 mm thick)
+PAD_HALF_HEIGHT = 0.01  # the rig's pads (mla_jax.sim.scene): 2 cm tall, centred on the tcp
+LIP_CLEARANCE = 0.0015
+LIP_HALF = (HANDLE_HALF[0] + 0.0025, HANDLE_HALF[1], 0.003)
+LIP_Z = GRASP_HEIGHT - PAD_HALF_HEIGHT - LIP_CLEARANCE - LIP_HALF[2]
 
 # wipe_board_hidden (see the module docstring)
 HIDDEN_FELT_STIFFNESS = (300.0, 2400.0)  # N/m, log-uniform per episode
@@ -130,7 +149,7 @@ def _box(name, half, pos, rgba, extra):
     return f'<geom name="{name}" type="box" size="{f(half)}" pos="{f(pos)}" rgba="{f(rgba)}" {extra}/>'
 
 
-def _fragment() -> str:
+def _fragment(lip: bool = False) -> str:
     visual = 'contype="0" conaffinity="0" mass="0"'
     handle = _box(
         "eraser_handle", HANDLE_HALF, (0, 0, HANDLE_Z), (0.2, 0.35, 0.75, 1),
@@ -140,6 +159,8 @@ def _fragment() -> str:
         "eraser_knob", KNOB_HALF, (0, 0, KNOB_Z), (0.2, 0.35, 0.75, 1),
         'contype="2" conaffinity="4" condim="3" mass="0.01"',
     )
+    if lip:  # touches the pads (and the hand) only, as the knob does
+        knob += _box("eraser_lip", LIP_HALF, (0, 0, LIP_Z), (0.2, 0.35, 0.75, 1), 'contype="2" conaffinity="4" condim="3" mass="0.005"')
     felt = _box(
         "eraser_felt", FELT_HALF, (0, 0, FELT_HALF[2]), (0.25, 0.25, 0.25, 1),
         f'contype="2" conaffinity="9" condim="1" mass="{FELT_MASS}"',  # condim: see the module docstring
@@ -186,10 +207,11 @@ class WipeBoard(BoundTask):
     force_band = (FORCE_LOW, FORCE_HIGH)
 
     def __init__(self, hidden_physics: bool = False):
-        self.objects = _fragment()
+        self.objects = _fragment(lip=hidden_physics)
         self.hidden_physics = hidden_physics
         if hidden_physics:
             self.name = "wipe_board_hidden"
+            self.action_reference = "command"  # a held step keeps loading the felt (mla_jax.sim.control)
             self.force_band = HIDDEN_FORCE_BAND
             self.episode_length = 110  # a soft felt takes more press steps
 
