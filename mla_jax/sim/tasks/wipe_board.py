@@ -27,9 +27,9 @@ workspace centre line (which side is random), at random positions and headings, 
 board's height.
 
 Contact bits: the felt collides with the table and the board, the board with the felt only,
-the handle with the table and the pads/hand, the knob with the pads/hand only (a subset of
-what ``OBJECT_CONTACT_ATTRS`` would give: MJX evaluates 9 candidate pairs, where the default
-bits on all four geoms would give 19).
+the handle with the table and the pads/hand, the knob (and wipe_board_hidden's lip) with the
+pads/hand only (a subset of what ``OBJECT_CONTACT_ATTRS`` would give: MJX evaluates 9 candidate
+pairs, 12 with the lip, where the default bits on all four geoms would give 19).
 
 The board is slippery: the felt/board contact is frictionless (condim 1 on both geoms; the
 felt/table contact keeps MuJoCo's max rule, condim 3 with the table's friction 1, so the eraser
