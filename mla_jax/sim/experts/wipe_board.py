@@ -41,11 +41,11 @@ FELT_WEIGHT = task_mod.FELT_MASS * 9.81  # newtons the felt adds to its spring's
 BLIND_SAG = 0.0008  # metres, the measured reference only
 BLIND_COMPRESSION = (HIDDEN_WIPE_FORCE - task_mod.FELT_PRELOAD - FELT_WEIGHT) / NOMINAL_STIFFNESS
 # The offset twin (``blind="offset"``) presses by command instead: it lowers at PRESS_STEP until the
-# felt is seen on the board, then steps OFFSET_DZ down for OFFSET_PRESS_STEPS press-phase steps
-# and wipes holding that command. OFFSET_DZ x OFFSET_PRESS_STEPS is the command the touch expert
-# adds after first contact to hold the band's middle on the nominal felt: the handle's slide onto
-# its lip (~4.7 mm), the nominal compression (4.2 mm) and the arm's give under the load (~2.7 mm):
-# 10.5 to 19.3 mm over 336-1514 N/m at 6 N (12 keys), so about 11.5 mm at 5 N on 849 N/m.
+# felt is seen on the board, then steps OFFSET_DZ down for OFFSET_PRESS_STEPS steps on the board
+# and wipes holding that command. The press is set, by trial over 12 keys, to hold about the band's
+# middle on the nominal felt: 7 mm of command compressed every felt by 3.5-5.6 mm and held 5 N at
+# about 950 N/m (the nominal is 849); 11.5 mm (what the touch expert adds after first contact on
+# the nominal felt, at 6 N) compressed them by ~9 mm and held 5 N at ~420 N/m.
 OFFSET_DZ = 0.0007
 OFFSET_PRESS_STEPS = 10
 # On the measured reference (the task's before its lip and commanded reference) a steady step was
