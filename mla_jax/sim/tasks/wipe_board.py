@@ -78,7 +78,7 @@ pinched faces, ``LIP_CLEARANCE`` under the pads' bottom edges at the grasp): wit
 handle slid up the grip under the press, at a speed the press force set (soft-contact creep, in
 MuJoCo C 3 mm/s at 3 N and 7 mm/s at 6 N up the pinched handle), so any steady descent held one
 force, whatever the felt, and a touch-blind press at 1.3 mm a step wiped 50 of 50 episodes. With
-the lip the handle slides about 4.5 mm (from hanging on the knob) and then stops on the pads'
+the lip the handle slides about 4.7 mm (from hanging on the knob) and then stops on the pads'
 bottom edges, which carry the rest of the press: that contact is on the pads, so the touch
 reading (their force along the fingertips) still includes it.
 """
