@@ -54,7 +54,7 @@ def test_blind_expert_flag_is_checked():
     from mla_jax.errors import UnknownNameError
 
     with pytest.raises(UnknownNameError, match="no touch-blind expert for task 'press_stamp'; tasks with one: "
-                                               "press_stamp_hidden, wipe_board_hidden"):
+                                               "press_stamp_hidden, wipe_board_hidden, lift_fragile_hidden"):
         make_expert(make_env(get_task(TASK)), blind=True)
     with pytest.raises(ValueError, match=r"blind='force': a touch-blind expert's rule is one of \('depth', 'offset'\)"):
         make_expert(make_env(get_task("press_stamp_hidden")), blind="force")

@@ -140,7 +140,8 @@ def test_lift_fragile_full_grip_breaks_the_box():
 
 
 # Tasks whose own test file runs this check with task-specific assertions added.
-OWN_100_EPISODE_CHECK = {"press_stamp_hidden", "wipe_board", "wipe_board_hidden", "place_dish_rack", "bimanual_lift"}
+OWN_100_EPISODE_CHECK = {"press_stamp_hidden", "wipe_board", "wipe_board_hidden", "place_dish_rack", "bimanual_lift",
+                         "lift_fragile_hidden"}
 
 
 @pytest.mark.slow

@@ -34,6 +34,7 @@ EXPERT_MODULES = {
     "press_stamp": "mla_jax.sim.experts.press_stamp",
     "press_stamp_hidden": "mla_jax.sim.experts.press_stamp",
     "lift_fragile": "mla_jax.sim.experts.lift_fragile",
+    "lift_fragile_hidden": "mla_jax.sim.experts.lift_fragile",
     "wipe_board": "mla_jax.sim.experts.wipe_board",
     "wipe_board_hidden": "mla_jax.sim.experts.wipe_board",
     "place_dish_rack": "mla_jax.sim.experts.place_dish_rack",
@@ -42,7 +43,7 @@ EXPERT_MODULES = {
 
 
 # tasks whose success rests on hidden physics that touch reveals, with a touch-blind expert
-BLIND_EXPERTS = ("press_stamp_hidden", "wipe_board_hidden")
+BLIND_EXPERTS = ("press_stamp_hidden", "wipe_board_hidden", "lift_fragile_hidden")
 
 
 def make_expert(env, *, blind: bool | str = False) -> Expert:

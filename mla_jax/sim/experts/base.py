@@ -30,7 +30,7 @@ from mla_jax.sim import control
 from mla_jax.sim.env import RigEnv, RigObservation, SimState, make_batched_rollout
 from mla_jax.sim.scene import ArmInfo
 
-MEMORY_SIZE = 4
+MEMORY_SIZE = 6
 
 
 @flax.struct.dataclass

@@ -37,6 +37,7 @@ _TASKS = {
     "press_stamp": ("mla_jax.sim.tasks.press_stamp", "PressStamp"),
     "press_stamp_hidden": ("mla_jax.sim.tasks.press_stamp", "PressStamp", {"hidden_physics": True}),
     "lift_fragile": ("mla_jax.sim.tasks.lift_fragile", "LiftFragile"),
+    "lift_fragile_hidden": ("mla_jax.sim.tasks.lift_fragile", "LiftFragile", {"hidden_physics": True}),
     "wipe_board": ("mla_jax.sim.tasks.wipe_board", "WipeBoard"),
     "wipe_board_hidden": ("mla_jax.sim.tasks.wipe_board", "WipeBoard", {"hidden_physics": True}),
     "place_dish_rack": ("mla_jax.sim.tasks.place_dish_rack", "PlaceDishRack"),
