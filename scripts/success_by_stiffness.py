@@ -3,7 +3,7 @@
     python scripts/success_by_stiffness.py EVAL/report.json [...] [--bins 4]
 
 For every hidden-stiffness task in a report (press_stamp_hidden's stamp spring,
-wipe_board_hidden's felt), the stiffness of each evaluated episode is recovered from its reset key
+wipe_board_hidden's felt; and lift_fragile_hidden's crush strength, in newtons), the stiffness of each evaluated episode is recovered from its reset key
 (the keys evaluate.py used: ``rollout.evaluation_keys`` with the report's seed and batch) through
 ``RigEnv.initial_info``, the same draw ``RigEnv.reset`` makes, so nothing but the report is read;
 the bins split the task's log-uniform range into equal parts.
@@ -18,19 +18,20 @@ import numpy as np
 
 from mla_jax.evaluation.rollout import evaluation_keys
 from mla_jax.sim.env import make_env
-from mla_jax.sim.tasks import get_task, press_stamp, wipe_board
+from mla_jax.sim.tasks import get_task, lift_fragile, press_stamp, wipe_board
 
-# task -> (its info key, the (low, high) N/m range it draws from)
+# task -> (its info key, the (low, high) range it draws from log-uniformly, the range's unit)
 HIDDEN_STIFFNESS = {
-    "press_stamp_hidden": ("spring_stiffness", press_stamp.HIDDEN_SPRING_STIFFNESS),
-    "wipe_board_hidden": ("felt_stiffness", wipe_board.HIDDEN_FELT_STIFFNESS),
+    "press_stamp_hidden": ("spring_stiffness", press_stamp.HIDDEN_SPRING_STIFFNESS, "N/m"),
+    "wipe_board_hidden": ("felt_stiffness", wipe_board.HIDDEN_FELT_STIFFNESS, "N/m"),
+    "lift_fragile_hidden": ("crush_force", lift_fragile.HIDDEN_CRUSH_FORCE, "N"),
 }
 
 
 def episode_stiffness(task: str, seed: int, episodes: int, batch: int) -> np.ndarray:
     """N/m of the hidden spring of each of the first ``episodes`` evaluation episodes of ``task``
     -> f32[episodes]."""
-    field, _ = HIDDEN_STIFFNESS[task]
+    field = HIDDEN_STIFFNESS[task][0]
     env = make_env(get_task(task))
     initial_info = jax.jit(jax.vmap(env.initial_info))
     out = [np.asarray(initial_info(evaluation_keys(seed, task, i, batch)[0])[field])
@@ -63,9 +64,11 @@ def main(argv=None) -> int:
             result = report["tasks"][task]
             k = episode_stiffness(task, int(meta["seed"]), int(result["episodes"]), int(meta["batch"]))
             success = np.asarray(result["per_episode_success"], bool)
-            edges, which = stiffness_bins(k, *HIDDEN_STIFFNESS[task][1], args.bins)
-            cells = [f"{edges[b]:.0f}-{edges[b + 1]:.0f} N/m: {int(success[which == b].sum())}/{int((which == b).sum())}"
-                     for b in range(args.bins)]
+            _, (low, high), unit = HIDDEN_STIFFNESS[task]
+            edges, which = stiffness_bins(k, low, high, args.bins)
+            digits = 0 if unit == "N/m" else 2
+            cells = [f"{edges[b]:.{digits}f}-{edges[b + 1]:.{digits}f} {unit}: "
+                     f"{int(success[which == b].sum())}/{int((which == b).sum())}" for b in range(args.bins)]
             print(f"{path} {task}: {int(success.sum())}/{len(success)};  " + ";  ".join(cells))
     return 0
 

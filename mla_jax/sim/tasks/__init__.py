@@ -9,6 +9,9 @@ in [0, 1]. Its scripted expert is ``mla_jax.sim.experts.make_expert(env)``.
 * ``press_stamp_hidden``: the same with a self-inking stamp whose hidden spring (250-2000 N/m)
   sets how deep a press must go: past 4 N, and never over 8 N (the print smudges).
 * ``lift_fragile``: lift a box that breaks if either pad's normal force exceeds a limit.
+* ``lift_fragile_hidden``: the same box with a hidden crush strength (its wall gives at 1.2-6 N) and
+  a mass tied to it: the grip must stop where the pads feel the wall give, and be firm enough for
+  a strong, heavy box.
 * ``wipe_board``: pick a sprung eraser and wipe a row of marked cells; a cell clears only while
   the felt slides over it with a contact force inside [3, 8] N.
 * ``wipe_board_hidden``: the same with a hidden per-episode felt stiffness (300-2400 N/m) and
