@@ -2,11 +2,11 @@
 
     python scripts/success_by_stiffness.py EVAL/report.json [...] [--bins 4]
 
-For every hidden-stiffness task in a report (press_stamp_hidden's stamp spring,
-wipe_board_hidden's felt; and lift_fragile_hidden's crush strength, in newtons), the stiffness of each evaluated episode is recovered from its reset key
-(the keys evaluate.py used: ``rollout.evaluation_keys`` with the report's seed and batch) through
-``RigEnv.initial_info``, the same draw ``RigEnv.reset`` makes, so nothing but the report is read;
-the bins split the task's log-uniform range into equal parts.
+For every hidden-stiffness task in a report (press_stamp_hidden's stamp spring, wipe_board_hidden's
+felt; and lift_fragile_hidden's crush strength, in newtons), the stiffness of each evaluated episode
+is recovered from its reset key (the keys evaluate.py used: ``rollout.evaluation_keys`` with the
+report's seed and batch) through ``RigEnv.initial_info``, the same draw ``RigEnv.reset`` makes, so
+nothing but the report is read; the bins split the task's log-uniform range into equal parts.
 """
 from __future__ import annotations
 

@@ -133,8 +133,8 @@ def test_hidden_strength_needs_touch_the_blind_expert_fails_where_the_touch_expe
           f"(blind upper 95% bound {wilson_interval(int(blind.sum()), 100)[1]:.0%})")
     edges = np.quantile(np.log(lift_fragile.HIDDEN_CRUSH_FORCE), [0.25, 0.5, 0.75])
     quartile = np.digitize(np.log(ps), edges)
-    print("by crush-strength quartile: touch", [f"{touch[quartile == q].sum()}/{(quartile == q).sum()}" for q in range(4)],
-          "blind", [f"{blind[quartile == q].sum()}/{(quartile == q).sum()}" for q in range(4)])
+    cells = lambda s: [f"{s[quartile == q].sum()}/{(quartile == q).sum()}" for q in range(4)]
+    print("by crush-strength quartile: touch", cells(touch), "blind", cells(blind))
     assert touch.mean() >= 0.9
     assert blind.mean() <= touch.mean() - 0.3
     nominal = expert_mod.NOMINAL_CRUSH

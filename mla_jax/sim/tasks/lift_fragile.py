@@ -17,10 +17,11 @@ strength (``MASS_PER_NEWTON``: a sturdier box is heavier), so a weak box needs a
 strong one a firm grip: the grips that hold it without crushing it lie between a fraction of its
 strength (the pads' soft friction lets a box creep down the grip once its weight passes about a
 fifth of the grip's two pad forces, and drops it) and its strength, a band that moves with the
-draw at both ends, which no one grip covers over the range. The cameras see a box of the nominal size and colour; what tells a
-strong box from a weak one is the force at which the pads feel the wall give. ``info`` holds
-``crush_force``, ``mass`` and the plate's travel ``wall_travel``; ``physics`` gives the MJX
-model fields (the spring's preload, the box's mass and inertia).
+draw at both ends, which no one grip covers over the range. The cameras see a box of the
+nominal size and colour; what tells a strong box from a weak one is the force at which the pads
+feel the wall give. ``info`` holds ``crush_force``, ``mass`` and the plate's travel
+``wall_travel``; ``physics`` gives the MJX model fields (the spring's preload, the box's mass and
+inertia).
 """
 from __future__ import annotations
 

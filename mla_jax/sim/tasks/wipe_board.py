@@ -160,7 +160,8 @@ def _fragment(lip: bool = False) -> str:
         'contype="2" conaffinity="4" condim="3" mass="0.01"',
     )
     if lip:  # touches the pads (and the hand) only, as the knob does
-        knob += _box("eraser_lip", LIP_HALF, (0, 0, LIP_Z), (0.2, 0.35, 0.75, 1), 'contype="2" conaffinity="4" condim="3" mass="0.005"')
+        knob += _box("eraser_lip", LIP_HALF, (0, 0, LIP_Z), (0.2, 0.35, 0.75, 1),
+                     'contype="2" conaffinity="4" condim="3" mass="0.005"')
     felt = _box(
         "eraser_felt", FELT_HALF, (0, 0, FELT_HALF[2]), (0.25, 0.25, 0.25, 1),
         f'contype="2" conaffinity="9" condim="1" mass="{FELT_MASS}"',  # condim: see the module docstring
