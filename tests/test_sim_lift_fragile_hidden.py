@@ -7,11 +7,12 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
+from mujoco import mjx
 
+from c_pinch import pinch_at_home
 from mla_jax.evaluation.mujoco_loop import episode_mj_model
 from mla_jax.evaluation.report import wilson_interval
 from mla_jax.sim import env as env_lib
-from mla_jax.sim.scene import FINGER_RANGE
 from mla_jax.sim.tasks import get_task, lift_fragile
 
 
@@ -42,19 +43,10 @@ def _squeeze_in_c(env, info, steps=40, ramp=0.35e-3):
     gripper closing ``ramp`` metres a control step. -> (wall-side pad force N, wall travel m) per step"""
     m = episode_mj_model(env, info)
     m.opt.gravity[:] = 0.0
-    d = mujoco.MjData(m)
-    d.qpos[:] = env.scene.home_qpos
     arm = env.scene.arms[0]
-    for i, a in enumerate(arm.arm_actuator_ids):
-        d.ctrl[a] = d.qpos[arm.joint_qpos_adr[i]]
-    mujoco.mj_forward(m, d)
-    tcp, adr = m.site("arm0_tcp").id, env.task.ids["adr"]
-    d.qpos[adr:adr + 3] = d.site_xpos[tcp]
-    quat = np.zeros(4)
-    mujoco.mju_mat2Quat(quat, d.site_xmat[tcp].copy())
-    d.qpos[adr + 3:adr + 7] = quat
-    wall_adr, wall_geom = env.task.ids["wall"].qpos_adr, int(m.geom("fragile_wall").id)
     g = lift_fragile.OBJECT_HALF[0]  # metres of command per finger: just outside contact
+    d = pinch_at_home(m, env.scene, env.task.ids["adr"], 0.0, g)
+    wall_adr, wall_geom = env.task.ids["wall"].qpos_adr, int(m.geom("fragile_wall").id)
     forces, travel = [], []
     for _ in range(steps):
         g -= ramp
@@ -99,7 +91,6 @@ def test_the_wall_holds_until_its_crush_strength_then_gives_and_the_box_is_crush
     for travel, broken in ((0.5 * lift_fragile.CRUSH_TRAVEL, False), (1.5 * lift_fragile.CRUSH_TRAVEL, True)):
         data.qpos[:] = env.scene.home_qpos
         data.qpos[task.ids["wall"].qpos_adr] = travel
-        from mujoco import mjx
         d = mjx.put_data(env.mj_model, data)
         new = task.update_info(info, d, jnp.zeros((1, 12)))
         assert bool(new["broken"]) == broken and float(new["wall_travel"]) == pytest.approx(travel)

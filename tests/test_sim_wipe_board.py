@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
+from c_pinch import pinch_at_home
 from mla_jax.evaluation.report import wilson_interval
 from mla_jax.sim import env as env_lib
 from mla_jax.sim.experts.base import make_expert_rollout
@@ -238,17 +239,9 @@ def _pushed_up_the_grip(task, push, seconds=2.0):
     newtons the lip presses on the pads at the end)"""
     env = env_lib.make_env(task)
     m, arm = env.mj_model, env.scene.arms[0]
-    d = mujoco.MjData(m)
-    d.qpos[:] = env.scene.home_qpos
-    for i, a in enumerate(arm.arm_actuator_ids):
-        d.ctrl[a] = d.qpos[arm.joint_qpos_adr[i]]
-    d.ctrl[arm.gripper_actuator_id] = 0.0
-    mujoco.mj_forward(m, d)
-    tcp, eraser = m.site("arm0_tcp").id, m.body("eraser").id
-    adr = task.ids["eraser_adr"]
-    d.qpos[adr:adr + 3] = d.site_xpos[tcp] - np.array([0.0, 0.0, wipe_board.GRASP_HEIGHT])
-    d.qpos[adr + 3:adr + 7] = (1.0, 0.0, 0.0, 0.0)
-    mujoco.mj_forward(m, d)
+    d = pinch_at_home(m, env.scene, task.ids["eraser_adr"], wipe_board.GRASP_HEIGHT, 0.0,
+                      quat=np.array([1.0, 0.0, 0.0, 0.0]))
+    tcp, eraser = arm.tcp_site_id, task.ids["eraser"]
     rel = lambda: d.xpos[eraser, 2] - d.site_xpos[tcp, 2]
     steps = int(round(1.0 / m.opt.timestep))
     for _ in range(steps):
